@@ -1,0 +1,304 @@
+"""Configuration: typed, validated science state (DESIGN decision 7).
+
+Reads a TOML run file and returns a frozen :class:`Config`; writes the resolved configuration
+beside every output.  In: TOML text or a path.  Out: ``Config`` objects, ``ConfigError`` with
+one message naming every offending key, its value and what is allowed.
+
+Every physical parameter of SPEC.md lives here, in SI-with-unit-suffix names (``_m``, ``_s``,
+``_deg``, ``_arcsec``, ``_mas``...).  Defaults are the SPEC values; ``configs/*.toml`` only
+change the scale.
+"""
+
+from __future__ import annotations
+
+import math
+import tomllib
+from pathlib import Path
+from typing import Annotated, Any, Literal
+
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
+
+__all__ = ["Config", "ConfigError", "load_config", "config_from_dict", "dump_config"]
+
+
+class ConfigError(ValueError):
+    """Invalid configuration; the message names the key, the value and what is allowed."""
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+
+
+PosFloat = Annotated[float, Field(gt=0)]
+NonNegFloat = Annotated[float, Field(ge=0)]
+Magnitude = Annotated[float, Field(ge=0.0, le=25.0)]
+
+
+class RunSection(_Section):
+    """Run-wide settings."""
+
+    seed: Annotated[int, Field(ge=0, le=2**63 - 1)] = 1
+    name: str = "simsim"
+
+
+class SkySection(_Section):
+    """SPEC 2: truth and a-priori catalogs."""
+
+    n_grid: Annotated[int, Field(ge=1, le=1_000_000)] = 3000
+    n_guide: Annotated[int, Field(ge=2, le=10_000_000)] = 20_000
+    grid_mag_min: Magnitude = 12.0
+    grid_mag_max: Magnitude = 12.0
+    guide_mag: Magnitude = 7.0
+    pm_sigma_mas_per_yr: NonNegFloat = 10.0
+    plx_min_mas: NonNegFloat = 0.2
+    plx_max_mas: NonNegFloat = 2.0
+    grid_pos_err_arcsec: NonNegFloat = 0.1
+    guide_pos_err_arcsec: NonNegFloat = 0.02
+    pm_err_mas_per_yr: NonNegFloat = 2.0
+    plx_err_mas: NonNegFloat = 1.0
+
+    @model_validator(mode="after")
+    def _ranges(self) -> SkySection:
+        if self.grid_mag_max < self.grid_mag_min:
+            raise ValueError(
+                f"sky.grid_mag_max = {self.grid_mag_max}: must be >= sky.grid_mag_min "
+                f"= {self.grid_mag_min}"
+            )
+        if self.plx_max_mas < self.plx_min_mas:
+            raise ValueError(
+                f"sky.plx_max_mas = {self.plx_max_mas}: must be >= sky.plx_min_mas "
+                f"= {self.plx_min_mas}"
+            )
+        return self
+
+
+class ScheduleSection(_Section):
+    """SPEC 3: fields, tiles and timing."""
+
+    mission_years: Annotated[float, Field(gt=0, le=20)] = 5.0
+    n_tiles: Annotated[int, Field(ge=1, le=1_000_000)] = 27_000
+    n_fields: Annotated[int, Field(ge=1, le=100_000)] = 768
+    for_radius_deg: Annotated[float, Field(gt=0, le=45.0)] = 7.5
+    sun_avoidance_deg: Annotated[float, Field(ge=0, lt=180.0)] = 45.0
+    max_targets: Annotated[int, Field(ge=1, le=1000)] = 20
+    guide_acquisition_s: NonNegFloat = 60.0
+    slew_s: NonNegFloat = 10.0
+    integration_s: PosFloat = 30.0
+    # Targets and guides are chosen from a-priori positions, so a star whose true position
+    # lies just outside the FoR could be scheduled; the planner keeps this margin inside the
+    # FoR edge (many sigma of the a-priori position error).
+    edge_margin_arcsec: NonNegFloat = 1.0
+
+
+class SpacecraftSection(_Section):
+    """SPEC 4: geometry, as-built offsets, motions, roll estimator."""
+
+    design: Literal["sim_classic"] = "sim_classic"
+    as_built_sigma_m: NonNegFloat = 3e-6
+    rock_amplitude_arcsec: NonNegFloat = 1.0
+    rock_slot_s: PosFloat = 20.0
+    vibration_amplitude_m: NonNegFloat = 1e-9
+    vibration_fmin_hz: NonNegFloat = 800.0
+    vibration_fmax_hz: NonNegFloat = 1200.0
+    roll_sigma_arcsec: NonNegFloat = 0.04
+
+    @model_validator(mode="after")
+    def _freq(self) -> SpacecraftSection:
+        if self.vibration_fmax_hz < self.vibration_fmin_hz:
+            raise ValueError(
+                f"spacecraft.vibration_fmax_hz = {self.vibration_fmax_hz}: must be >= "
+                f"spacecraft.vibration_fmin_hz = {self.vibration_fmin_hz}"
+            )
+        return self
+
+
+class InstrumentSection(_Section):
+    """SPEC 5-7: time structure, delay lines, feed-forward and white-light fringes."""
+
+    substeps: Annotated[int, Field(ge=1, le=64)] = 8
+    lead_in_ms: Annotated[int, Field(ge=0, le=10_000)] = 50
+    predictor_window_ms: Annotated[int, Field(ge=1, le=1000)] = 10
+    acquisition_sigma_m: NonNegFloat = 25e-9
+    pzt_ramp_m: PosFloat = 820e-9
+    band_min_m: PosFloat = 450e-9
+    band_max_m: PosFloat = 950e-9
+    n_bins: Annotated[int, Field(ge=1, le=64)] = 4
+    visibility: tuple[Annotated[float, Field(ge=0, le=1)], ...] = (1.0, 1.0, 1.0, 1.0)
+    counts_per_cell_mag7: PosFloat = 30.0
+    readout_sigma_counts: NonNegFloat = 3.0
+    science_min_counts_per_cell: PosFloat = 30.0
+
+    @model_validator(mode="after")
+    def _bins(self) -> InstrumentSection:
+        if self.band_max_m <= self.band_min_m:
+            raise ValueError(
+                f"instrument.band_max_m = {self.band_max_m}: must be > instrument.band_min_m "
+                f"= {self.band_min_m}"
+            )
+        if len(self.visibility) != self.n_bins:
+            raise ValueError(
+                f"instrument.visibility = {list(self.visibility)}: needs one value per bin "
+                f"(instrument.n_bins = {self.n_bins})"
+            )
+        return self
+
+
+class ErrorsSection(_Section):
+    """SPEC 8: every error source, each switchable."""
+
+    gauge_white_m: NonNegFloat = 1.3e-9
+    gauge_walk_m: NonNegFloat = 0.8e-9
+    delay_line_white_m: NonNegFloat = 1.3e-9
+    delay_line_walk_m: NonNegFloat = 0.8e-9
+    delay_line_zero_sigma_m: NonNegFloat = 3e-6
+    walk_reference_s: PosFloat = 5 * 3600.0
+    walk_mode: Literal["tile", "mission"] = "tile"
+    roll: bool = True
+    catalog: bool = True
+    photon: bool = True
+    readout: bool = True
+    as_built: bool = True
+    rocking: bool = True
+    vibration: bool = True
+    uncalibrated_form: Literal["none", "cubic", "random"] = "none"
+    uncalibrated_sigma_m: NonNegFloat = 0.0
+    uncalibrated_corr_length: Annotated[float, Field(gt=0, le=10)] = 0.1
+
+
+class FringeSection(_Section):
+    """SPEC 9: fringe estimation options."""
+
+    bias_correction: bool = True
+    # Test switch (SPEC 4 tests): replace FRING's estimate by the true mean residual delay.
+    perfect_fringe: bool = False
+
+
+class FastsimSection(_Section):
+    """SPEC 12: the surrogate step and its calibration file."""
+
+    step_ms: Annotated[float, Field(ge=1, le=100)] = 10.0
+    calibration_file: str = ""
+
+    @field_validator("step_ms")
+    @classmethod
+    def _multiple(cls, v: float) -> float:
+        if abs(v - round(v)) > 1e-9:
+            raise ValueError("must be a whole multiple of 1 ms, from 1 to 100")
+        return float(round(v))
+
+
+class GridfitSection(_Section):
+    """SPEC 13: the grid solution."""
+
+    tolerance_uas: PosFloat = 1e-3
+    max_iterations: Annotated[int, Field(ge=1, le=100)] = 10
+    baseline_length: Literal["fixed", "global", "per_tile"] = "fixed"
+
+
+class Config(_Section):
+    """The whole resolved configuration of a run."""
+
+    run: RunSection = RunSection()
+    sky: SkySection = SkySection()
+    schedule: ScheduleSection = ScheduleSection()
+    spacecraft: SpacecraftSection = SpacecraftSection()
+    instrument: InstrumentSection = InstrumentSection()
+    errors: ErrorsSection = ErrorsSection()
+    fringe: FringeSection = FringeSection()
+    fastsim: FastsimSection = FastsimSection()
+    gridfit: GridfitSection = GridfitSection()
+
+    @model_validator(mode="after")
+    def _fits_in_mission(self) -> Config:
+        s = self.schedule
+        tile_s = s.guide_acquisition_s + s.max_targets * (s.slew_s + s.integration_s)
+        mission_s = s.mission_years * 365.25 * 86400.0
+        if s.n_tiles * tile_s > mission_s:
+            raise ValueError(
+                f"schedule.n_tiles = {s.n_tiles}: {s.n_tiles} tiles of up to {tile_s:.0f} s do "
+                f"not fit in schedule.mission_years = {s.mission_years}; allowed at most "
+                f"{math.floor(mission_s / tile_s)}"
+            )
+        return self
+
+    def with_overrides(self, **sections: dict[str, Any]) -> Config:
+        """Return a validated copy with some keys replaced, e.g. ``errors={"photon": False}``."""
+        data = self.model_dump()
+        for name, values in sections.items():
+            if name not in data:
+                raise ConfigError(f"unknown section {name!r}; allowed: {sorted(data)}")
+            data[name].update(values)
+        return config_from_dict(data)
+
+
+def _describe(err: dict[str, Any]) -> str:
+    key = ".".join(str(p) for p in err["loc"]) or "<top level>"
+    msg = err["msg"]
+    if msg.startswith("Value error, "):
+        msg = msg[len("Value error, ") :]
+        # Cross-field messages already name their keys.
+        if err["loc"] == () or msg.split(" ", 1)[0].count(".") >= 1:
+            return msg
+    if err["type"] == "extra_forbidden":
+        parent = err["loc"][:-1]
+        allowed = _allowed_keys(parent)
+        return f"{key}: unknown key; allowed keys here: {', '.join(allowed)}"
+    value = err.get("input")
+    return f"{key} = {value!r}: {msg}"
+
+
+def _allowed_keys(loc: tuple[Any, ...]) -> list[str]:
+    model: type[BaseModel] = Config
+    for part in loc:
+        field = model.model_fields.get(str(part))
+        if field is None or not isinstance(field.annotation, type):
+            return []
+        model = field.annotation  # type: ignore[assignment]
+    return sorted(model.model_fields)
+
+
+def config_from_dict(data: dict[str, Any]) -> Config:
+    """Validate a nested dict into a :class:`Config`; raise :class:`ConfigError` if invalid."""
+    try:
+        return Config.model_validate(data)
+    except ValidationError as exc:
+        lines = [_describe(e) for e in exc.errors()]
+        raise ConfigError("invalid configuration: " + "; ".join(lines)) from None
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read and validate a TOML run file (``None`` gives the SPEC defaults)."""
+    if path is None:
+        return Config()
+    p = Path(path)
+    if not p.is_file():
+        raise ConfigError(f"configuration file {str(p)!r} does not exist")
+    try:
+        data = tomllib.loads(p.read_text())
+    except tomllib.TOMLDecodeError as exc:
+        raise ConfigError(f"configuration file {str(p)!r} is not valid TOML: {exc}") from None
+    return config_from_dict(data)
+
+
+def _toml_value(v: Any) -> str:
+    if isinstance(v, bool):
+        return "true" if v else "false"
+    if isinstance(v, int):
+        return str(v)
+    if isinstance(v, float):
+        return repr(v)
+    if isinstance(v, str):
+        return '"' + v.replace("\\", "\\\\").replace('"', '\\"') + '"'
+    if isinstance(v, (list, tuple)):
+        return "[" + ", ".join(_toml_value(x) for x in v) + "]"
+    raise TypeError(f"cannot write {v!r} to TOML")
+
+
+def dump_config(cfg: Config) -> str:
+    """The resolved configuration as TOML text (every key, defaults included)."""
+    out = ["# Resolved SIMsim configuration: every key, defaults included."]
+    for section, values in cfg.model_dump().items():
+        out.append(f"\n[{section}]")
+        for key, value in values.items():
+            out.append(f"{key} = {_toml_value(value)}")
+    return "\n".join(out) + "\n"
