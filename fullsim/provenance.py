@@ -1,0 +1,163 @@
+"""Provenance and atomic table output shared by every stage (DESIGN decision 4).
+
+In: a resolved configuration, a seed, the command that ran.  Out: a JSON-able provenance dict,
+Parquet files carrying it in their schema metadata (key ``simsim``), written atomically
+(temporary file in the same folder, fsync, rename), and readers that return it.
+
+Table metadata deliberately holds no wall-clock time, so that the same inputs and seed give
+byte-identical files; creation times go into ``summary.json``.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+import tempfile
+from importlib import metadata
+from pathlib import Path
+from typing import Any
+
+import pandas as pd
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from fullsim.config import Config, dump_config
+
+__all__ = [
+    "code_version",
+    "provenance",
+    "write_parquet",
+    "read_parquet",
+    "read_provenance",
+    "write_text_atomic",
+    "write_json_atomic",
+]
+
+_META_KEY = b"simsim"
+
+
+def code_version() -> str:
+    """Package version plus the git commit of the source tree when it is a checkout."""
+    try:
+        version = metadata.version("simsim")
+    except metadata.PackageNotFoundError:
+        version = "0+unknown"
+    root = Path(__file__).resolve().parent.parent
+    try:
+        commit = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=False,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        commit, dirty = "", ""
+    if commit:
+        version += f"+g{commit}" + (".dirty" if dirty else "")
+    return version
+
+
+def provenance(cfg: Config, seed: int, stage: str, **extra: Any) -> dict[str, Any]:
+    """The provenance record stored with every table of a run.
+
+    Parameters
+    ----------
+    cfg : Config
+        Resolved configuration (stored in full as TOML text).
+    seed : int
+        Run seed.
+    stage : str
+        Which stage wrote the table (``"schedule"``, ``"fullsim"``...).
+    **extra
+        Further JSON-able items (e.g. ``t_ref_s``).
+    """
+    rec: dict[str, Any] = {
+        "stage": stage,
+        "seed": int(seed),
+        "code_version": code_version(),
+        "config_toml": dump_config(cfg),
+    }
+    rec.update(extra)
+    return rec
+
+
+def _atomic_target(path: Path) -> tuple[int, str]:
+    path.parent.mkdir(parents=True, exist_ok=True)
+    return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+
+
+def _finish(tmp: str, path: Path) -> None:
+    with open(tmp, "rb+") as fh:
+        os.fsync(fh.fileno())
+    # mkstemp creates 0600; outputs are ordinary files readable as the umask allows.
+    umask = os.umask(0)
+    os.umask(umask)
+    os.chmod(tmp, 0o666 & ~umask)
+    os.replace(tmp, path)
+
+
+def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict[str, Any]) -> Path:
+    """Write ``df`` to Parquet atomically with ``meta`` as JSON under the ``simsim`` key."""
+    path = Path(path)
+    table = pa.Table.from_pandas(df, preserve_index=False)
+    schema_meta = dict(table.schema.metadata or {})
+    schema_meta[_META_KEY] = json.dumps(meta, sort_keys=True).encode("utf-8")
+    table = table.replace_schema_metadata(schema_meta)
+    fd, tmp = _atomic_target(path)
+    os.close(fd)
+    try:
+        pq.write_table(table, tmp, compression="zstd")
+        _finish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def read_provenance(path: str | Path) -> dict[str, Any]:
+    """The provenance dict stored in a Parquet file by :func:`write_parquet`."""
+    md = pq.read_schema(path).metadata or {}
+    if _META_KEY not in md:
+        raise ValueError(f"{path}: no SIMsim provenance in the Parquet metadata")
+    return json.loads(md[_META_KEY].decode("utf-8"))
+
+
+def read_parquet(path: str | Path, columns: list[str] | None = None) -> pd.DataFrame:
+    """Read a SIMsim Parquet table (plain pandas, no pickle)."""
+    return pq.read_table(path, columns=columns).to_pandas()
+
+
+def write_text_atomic(path: str | Path, text: str) -> Path:
+    """Write a text file atomically."""
+    path = Path(path)
+    fd, tmp = _atomic_target(path)
+    try:
+        with os.fdopen(fd, "w") as fh:
+            fh.write(text)
+        _finish(tmp, path)
+    except BaseException:
+        if os.path.exists(tmp):
+            os.unlink(tmp)
+        raise
+    return path
+
+
+def write_json_atomic(path: str | Path, obj: Any) -> Path:
+    """Write JSON (sorted keys, indented) atomically."""
+    return write_text_atomic(path, json.dumps(obj, indent=2, sort_keys=True) + "\n")
+
+
+def command_line() -> str:
+    """The command line of this process, for summaries."""
+    return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])

@@ -1,0 +1,408 @@
+"""Step 0, the observing schedule (SPEC 3).
+
+In: the configuration (sky and schedule sections) and a seed.  Out: a :class:`Schedule` with
+the truth and a-priori catalogs and the true and a-priori observation tables of
+``docs/schemas.md`` (one row per observation, tile columns repeated), plus a summary.
+
+Choices where SPEC leaves room (also in ``docs/model.md``):
+
+- Field centres: a Fibonacci lattice on the sphere (near-uniform for any count; 768 points give
+  a spacing of ~7.3°).
+- Tile start times: evenly spaced over the mission.  Each tile observes, among the fields whose
+  boresight is at least the Sun-avoidance angle from the Sun over the whole tile, the one with
+  the fewest visits so far (ties: the least recently visited, then the lowest id) — fields are
+  visited in turn and every field gets the same number of tiles to within one.
+- Position angle of the k-th visit of field f: ψ = π·frac(h_f + k·φ⁻¹), with φ⁻¹ the golden
+  ratio conjugate and h_f a random per-field phase: a low-discrepancy sequence that spreads the
+  visits over [0, π) whatever their number.
+- Targets and guides are chosen from a-priori positions of date at the tile start (the planner
+  knows no better), inside the FoR less ``edge_margin_arcsec`` so that true positions are inside
+  too; targets nearest the boresight first, at most ``max_targets``; guides: among the guide
+  stars inside, the two with the smallest and largest ŷ_body coordinate (largest separation
+  along ŷ_body, the attitude leverage of two x̂-baselines).
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+
+from fullsim.config import Config
+from fullsim.rng import stream
+from fullsim.sky import (
+    YEAR_S,
+    catalog_params,
+    east_north,
+    make_catalogs,
+    position_of_date,
+    sun_direction,
+    unit_vector,
+)
+
+__all__ = ["Schedule", "make_schedule", "fibonacci_sphere", "SCIENCE_BASELINE_M"]
+
+# Design length of the science baseline S1 -> S7 (SPEC 4); B_reg has this length.
+SCIENCE_BASELINE_M = 10.0
+_GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
+
+
+@dataclass
+class Schedule:
+    """A generated schedule: catalogs, observation tables and their summary."""
+
+    catalog_true: pd.DataFrame
+    catalog_apriori: pd.DataFrame
+    obs_true: pd.DataFrame
+    obs_apriori: pd.DataFrame
+    fields: np.ndarray
+    t_ref_s: float
+    summary: dict = field(default_factory=dict)
+
+
+def fibonacci_sphere(n: int) -> np.ndarray:
+    """``n`` near-uniform unit vectors ``[n, 3]`` (Fibonacci lattice, equal-area in z)."""
+    i = np.arange(n, dtype=np.float64) + 0.5
+    z = 1.0 - 2.0 * i / n
+    lon = np.mod(2.0 * np.pi * i * _GOLDEN, 2.0 * np.pi)
+    r = np.sqrt(1.0 - z * z)
+    return np.stack([r * np.cos(lon), r * np.sin(lon), z], axis=-1)
+
+
+def _lonlat(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    return np.arctan2(v[..., 1], v[..., 0]), np.arcsin(np.clip(v[..., 2], -1.0, 1.0))
+
+
+def _assign_fields(cfg: Config, fields: np.ndarray, seed: int):
+    """Tile start times, field per tile and position angle per tile."""
+    s = cfg.schedule
+    mission_s = s.mission_years * YEAR_S
+    tile_max_s = s.guide_acquisition_s + s.max_targets * (s.slew_s + s.integration_s)
+    spacing = mission_s / s.n_tiles
+    t_tile = (np.arange(s.n_tiles) + 0.5) * spacing - 0.5 * min(spacing, tile_max_s)
+    t_tile = np.maximum(t_tile, 0.0)
+    cos_limit = np.cos(np.radians(s.sun_avoidance_deg))
+    sun0 = sun_direction(t_tile)
+    sun1 = sun_direction(t_tile + tile_max_s)
+    # Allowed when the boresight is far enough from the Sun at tile start and end (the Sun
+    # moves ~0.04° in a tile, so the two ends bound the whole tile).
+    allowed = (sun0 @ fields.T <= cos_limit) & (sun1 @ fields.T <= cos_limit)
+    n_f = len(fields)
+    visits = np.zeros(n_f, dtype=np.int64)
+    last = np.full(n_f, -np.inf)
+    field_of_tile = np.empty(s.n_tiles, dtype=np.int64)
+    visit_index = np.empty(s.n_tiles, dtype=np.int64)
+    big = np.iinfo(np.int64).max // 4
+    for k in range(s.n_tiles):
+        ok = allowed[k]
+        if not ok.any():
+            raise ValueError(
+                f"schedule.sun_avoidance_deg = {s.sun_avoidance_deg}: no field is allowed at "
+                f"tile {k}; lower it or add fields"
+            )
+        score = np.where(ok, visits, big)
+        cand = np.flatnonzero(score == score.min())
+        f = cand[np.argmin(last[cand])] if len(cand) > 1 else cand[0]
+        field_of_tile[k] = f
+        visit_index[k] = visits[f]
+        visits[f] += 1
+        last[f] = t_tile[k]
+    phase = stream(seed, "schedule.position_angle").uniform(0.0, 1.0, n_f)
+    psi = np.pi * np.mod(phase[field_of_tile] + visit_index * _GOLDEN, 1.0)
+    return t_tile, field_of_tile, psi
+
+
+def _body_axes(boresight: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    lon, lat = _lonlat(boresight)
+    e, n = east_north(lon, lat)
+    x = np.cos(psi)[:, None] * e + np.sin(psi)[:, None] * n
+    y = np.cross(boresight, x)
+    return x, y
+
+
+def _candidates(
+    fields: np.ndarray, stars_ref: np.ndarray, radius_rad: float
+) -> tuple[np.ndarray, np.ndarray]:
+    """(field, star) pairs with the star within ``radius`` of the field centre at t_ref."""
+    cos_r = np.cos(radius_rad)
+    f_idx, s_idx = [], []
+    chunk = max(1, 2_000_000 // max(1, len(stars_ref)))
+    for a in range(0, len(fields), chunk):
+        dots = fields[a : a + chunk] @ stars_ref.T
+        ff, ss = np.nonzero(dots >= cos_r)
+        f_idx.append(ff + a)
+        s_idx.append(ss)
+    return np.concatenate(f_idx), np.concatenate(s_idx)
+
+
+def _pairs_for_tiles(field_of_tile: np.ndarray, cand_f: np.ndarray, cand_s: np.ndarray):
+    """Expand field candidates to (tile, star) pairs."""
+    order = np.argsort(cand_f, kind="stable")
+    cand_f, cand_s = cand_f[order], cand_s[order]
+    n_f = int(max(field_of_tile.max(), cand_f.max() if len(cand_f) else 0)) + 1
+    starts = np.searchsorted(cand_f, np.arange(n_f))
+    counts = np.bincount(cand_f, minlength=n_f)
+    per_tile = counts[field_of_tile]
+    tile_idx = np.repeat(np.arange(len(field_of_tile)), per_tile)
+    offs = np.arange(per_tile.sum()) - np.repeat(np.cumsum(per_tile) - per_tile, per_tile)
+    star_idx = cand_s[np.repeat(starts[field_of_tile], per_tile) + offs]
+    return tile_idx, star_idx
+
+
+def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) -> Schedule:
+    """Generate catalogs and the five-year schedule (SPEC 2–3).
+
+    Parameters
+    ----------
+    cfg : Config
+        Resolved configuration.
+    seed : int, optional
+        Run seed; defaults to ``cfg.run.seed``.
+    progress : bool
+        Print nothing (the schedule takes seconds); kept for a uniform interface.
+
+    Returns
+    -------
+    Schedule
+    """
+    t0 = time.perf_counter()
+    seed = cfg.run.seed if seed is None else int(seed)
+    s = cfg.schedule
+    mission_s = s.mission_years * YEAR_S
+    t_ref = 0.5 * mission_s
+    truth, apriori = make_catalogs(cfg.sky, seed)
+    p_true = catalog_params(truth)
+    p_ap = catalog_params(apriori)
+    is_guide = truth["is_guide"].to_numpy()
+    grid_ids = np.flatnonzero(~is_guide)
+    guide_ids = np.flatnonzero(is_guide)
+
+    fields = fibonacci_sphere(s.n_fields)
+    t_tile, field_of_tile, psi = _assign_fields(cfg, fields, seed)
+    bore = fields[field_of_tile]
+    xb, yb = _body_axes(bore, psi)
+
+    radius = np.radians(s.for_radius_deg)
+    inner = radius - np.radians(s.edge_margin_arcsec / 3600.0)
+    # Candidates by t_ref positions with a generous pad: stars move < 0.1" over the mission.
+    pad = np.radians(0.05)
+    u_ref = unit_vector(p_ap[:, 0], p_ap[:, 1])
+
+    # Targets.
+    cf, cs = _candidates(fields, u_ref[grid_ids], radius + pad)
+    ti, si = _pairs_for_tiles(field_of_tile, cf, grid_ids[cs])
+    u_t = position_of_date(p_ap[si], t_tile[ti], t_ref)
+    cosd = np.sum(u_t * bore[ti], axis=-1)
+    keep = cosd >= np.cos(inner)
+    ti, si, cosd = ti[keep], si[keep], cosd[keep]
+    order = np.lexsort((si, -cosd, ti))
+    ti, si = ti[order], si[order]
+    rank = np.arange(len(ti)) - np.searchsorted(ti, ti)
+    keep = rank < s.max_targets
+    ti, si, rank = ti[keep], si[keep], rank[keep]
+    if len(ti) == 0:
+        raise ValueError("the schedule has no observations: no grid star falls inside any FoR")
+
+    # Guides: extremes of the ŷ_body coordinate among the guide stars inside the FoR.
+    gf, gs = _candidates(fields, u_ref[guide_ids], radius + pad)
+    gti, gsi = _pairs_for_tiles(field_of_tile, gf, guide_ids[gs])
+    ug = position_of_date(p_ap[gsi], t_tile[gti], t_ref)
+    gin = np.sum(ug * bore[gti], axis=-1) >= np.cos(inner)
+    gti, gsi, ug = gti[gin], gsi[gin], ug[gin]
+    n_in = np.bincount(gti, minlength=s.n_tiles)
+    if (n_in < 2).any():
+        bad = int(np.flatnonzero(n_in < 2)[0])
+        raise ValueError(
+            f"tile {bad} has {n_in[bad]} guide star(s) inside its FoR; two are needed "
+            f"(raise sky.n_guide = {cfg.sky.n_guide})"
+        )
+    ycoord = np.sum(ug * yb[gti], axis=-1)
+    order = np.lexsort((ycoord, gti))
+    first = np.searchsorted(gti[order], np.arange(s.n_tiles))
+    last = np.searchsorted(gti[order], np.arange(s.n_tiles), side="right") - 1
+    guide_a = gsi[order][first]
+    guide_b = gsi[order][last]
+
+    # Timing inside each tile.
+    per_obs = s.slew_s + s.integration_s
+    t_start = t_tile[ti] + s.guide_acquisition_s + rank * per_obs + s.slew_s
+    t_mid = t_start + 0.5 * s.integration_s
+    t_end = t_start + s.integration_s
+
+    base = pd.DataFrame(
+        {
+            "obs_id": np.arange(len(ti), dtype=np.int64),
+            "tile_id": ti.astype(np.int64),
+            "field_id": field_of_tile[ti].astype(np.int64),
+            "slot": rank.astype(np.int64),
+            "star_id": si.astype(np.int64),
+            "mag": truth["mag"].to_numpy()[si],
+            "t_tile_s": t_tile[ti],
+            "t_start_s": t_start,
+            "t_mid_s": t_mid,
+            "t_end_s": t_end,
+            "boresight_x": bore[ti, 0],
+            "boresight_y": bore[ti, 1],
+            "boresight_z": bore[ti, 2],
+            "psi_rad": psi[ti],
+            "xbody_x": xb[ti, 0],
+            "xbody_y": xb[ti, 1],
+            "xbody_z": xb[ti, 2],
+            "ybody_x": yb[ti, 0],
+            "ybody_y": yb[ti, 1],
+            "ybody_z": yb[ti, 2],
+            "breg_x_m": SCIENCE_BASELINE_M * xb[ti, 0],
+            "breg_y_m": SCIENCE_BASELINE_M * xb[ti, 1],
+            "breg_z_m": SCIENCE_BASELINE_M * xb[ti, 2],
+        }
+    )
+    ga, gb = guide_a[ti], guide_b[ti]
+
+    def with_positions(params: np.ndarray) -> pd.DataFrame:
+        df = base.copy()
+        us = position_of_date(params[si], t_mid, t_ref)
+        ua = position_of_date(params[ga], t_mid, t_ref)
+        ub = position_of_date(params[gb], t_mid, t_ref)
+        for j, c in enumerate("xyz"):
+            df[f"star_{c}"] = us[:, j]
+        df["offset_az"] = np.sum(us * xb[ti], axis=-1) / np.sin(radius)
+        df["offset_el"] = np.sum(us * yb[ti], axis=-1) / np.sin(radius)
+        df["guide_a_id"] = ga.astype(np.int64)
+        df["guide_b_id"] = gb.astype(np.int64)
+        for j, c in enumerate("xyz"):
+            df[f"guide_a_{c}"] = ua[:, j]
+        for j, c in enumerate("xyz"):
+            df[f"guide_b_{c}"] = ub[:, j]
+        return df
+
+    obs_true = with_positions(p_true)
+    obs_ap = with_positions(p_ap)
+    sched = Schedule(truth, apriori, obs_true, obs_ap, fields, t_ref)
+    sched.summary = summarize(sched, cfg, time.perf_counter() - t0)
+    return sched
+
+
+def summarize(sched: Schedule, cfg: Config, wall_s: float) -> dict:
+    """The schedule's summary figures (the keys of ``summary.json``)."""
+    o = sched.obs_true
+    n_grid = int((~sched.catalog_true["is_guide"]).sum())
+    n_guide = int(sched.catalog_true["is_guide"].sum())
+    counts = np.bincount(o["star_id"].to_numpy(), minlength=n_grid)[:n_grid]
+    tiles = o.drop_duplicates("tile_id")
+    n_tiles = cfg.schedule.n_tiles
+    bore = o[["boresight_x", "boresight_y", "boresight_z"]].to_numpy()
+    star = o[["star_x", "star_y", "star_z"]].to_numpy()
+    off = np.degrees(np.arccos(np.clip(np.sum(bore * star, axis=-1), -1.0, 1.0)))
+    ga = o[["guide_a_x", "guide_a_y", "guide_a_z"]].to_numpy()
+    gb = o[["guide_b_x", "guide_b_y", "guide_b_z"]].to_numpy()
+    goff = np.degrees(
+        np.arccos(np.clip(np.concatenate([np.sum(bore * ga, -1), np.sum(bore * gb, -1)]), -1, 1))
+    )
+    # Sun angle over every integration's start and end (and, through them, the whole tile).
+    sun_s = sun_direction(o["t_start_s"].to_numpy())
+    sun_e = sun_direction(o["t_end_s"].to_numpy())
+    tb = tiles[["boresight_x", "boresight_y", "boresight_z"]].to_numpy()
+    sun_t = sun_direction(tiles["t_tile_s"].to_numpy())
+    cos_all = np.concatenate(
+        [np.sum(bore * sun_s, -1), np.sum(bore * sun_e, -1), np.sum(tb * sun_t, -1)]
+    )
+    min_sun = float(np.degrees(np.arccos(np.clip(cos_all.max(), -1, 1))))
+    pa_bins = np.floor(np.degrees(tiles["psi_rad"].to_numpy()) / 10.0).astype(int)
+    cover = (
+        pd.DataFrame({"f": tiles["field_id"].to_numpy(), "b": pa_bins})
+        .groupby("f")["b"]
+        .nunique()
+        .to_numpy()
+        / 18.0
+    )
+    per_tile = o.groupby("tile_id").size()
+    tiles_per_field = np.bincount(tiles["field_id"].to_numpy(), minlength=len(sched.fields))
+    return {
+        "n_tiles": int(n_tiles),
+        "n_tiles_with_targets": int(len(tiles)),
+        "n_fields": int(len(sched.fields)),
+        "n_observations": int(len(o)),
+        "n_grid_stars": n_grid,
+        "n_guide_stars": n_guide,
+        "n_grid_stars_unobserved": int((counts == 0).sum()),
+        "obs_per_star_min": int(counts.min()),
+        "obs_per_star_median": float(np.median(counts)),
+        "obs_per_star_max": int(counts.max()),
+        "targets_per_tile_mean": float(len(o) / n_tiles),
+        "targets_per_tile_min": int(per_tile.min()) if len(tiles) == n_tiles else 0,
+        "targets_per_tile_max": int(per_tile.max()),
+        "tiles_per_field_min": int(tiles_per_field.min()),
+        "tiles_per_field_max": int(tiles_per_field.max()),
+        "min_sun_angle_deg": min_sun,
+        "max_target_offset_deg": float(off.max()),
+        "max_guide_offset_deg": float(goff.max()),
+        "position_angle_coverage": float(cover.mean()),
+        "mission_span_s": [float(o["t_start_s"].min()), float(o["t_end_s"].max())],
+        "t_ref_s": float(sched.t_ref_s),
+        "wall_s": float(wall_s),
+    }
+
+
+SCHEDULE_FILES = (
+    "catalog_true.parquet",
+    "catalog_apriori.parquet",
+    "schedule_true.parquet",
+    "schedule_apriori.parquet",
+)
+
+
+def write_schedule(sched: Schedule, cfg: Config, out_dir, seed: int) -> dict[str, str]:
+    """Write the four tables of a schedule with provenance; return {name: path}.
+
+    Every table is written atomically; the metadata holds the resolved configuration, the
+    seed, the code version, ``t_ref_s``, ``for_radius_deg`` and the science baseline length.
+    """
+    from pathlib import Path
+
+    from fullsim.provenance import provenance, write_parquet
+
+    out = Path(out_dir)
+    meta = provenance(
+        cfg,
+        seed,
+        "schedule",
+        t_ref_s=float(sched.t_ref_s),
+        for_radius_deg=float(cfg.schedule.for_radius_deg),
+        science_baseline_m=SCIENCE_BASELINE_M,
+    )
+    tables = dict(
+        zip(
+            SCHEDULE_FILES,
+            (sched.catalog_true, sched.catalog_apriori, sched.obs_true, sched.obs_apriori),
+            strict=True,
+        )
+    )
+    paths = {}
+    for name, df in tables.items():
+        kind = "truth" if "true" in name else "apriori"
+        paths[name] = str(write_parquet(df, out / name, {**meta, "table": name, "kind": kind}))
+    return paths
+
+
+def read_schedule(sched_dir):
+    """Read a schedule directory written by ``simsim schedule``.
+
+    Returns
+    -------
+    dict
+        ``catalog_true``, ``catalog_apriori``, ``obs_true``, ``obs_apriori`` DataFrames and
+        ``meta`` (the provenance of ``schedule_apriori.parquet``).
+    """
+    from pathlib import Path
+
+    from fullsim.provenance import read_parquet, read_provenance
+
+    d = Path(sched_dir)
+    missing = [n for n in SCHEDULE_FILES if not (d / n).is_file()]
+    if missing:
+        raise FileNotFoundError(f"schedule directory {str(d)!r} lacks {', '.join(missing)}")
+    out = {n.split(".")[0].replace("schedule_", "obs_"): read_parquet(d / n) for n in SCHEDULE_FILES}
+    out["meta"] = read_provenance(d / "schedule_apriori.parquet")
+    return out
