@@ -1,0 +1,100 @@
+"""Task functions for tests/test_runner.py (a module of its own so Dask workers import it by name).
+
+Also a small driver, ``python -c "import runner_tasks; runner_tasks.main()" ARGS``, that the
+kill-and-resume test starts as a subprocess and SIGKILLs part-way.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from fullsim.rng import stream
+from studies.runner import TaskSpec, run_tasks
+
+#: Seconds each task sleeps (read from the environment so that it is not part of the task spec).
+SLEEP_ENV = "SIMSIM_TEST_TASK_SLEEP_S"
+
+
+def seeded_table(task: TaskSpec) -> pd.DataFrame:
+    """A deterministic table per task: Gaussian values from the (seed, task id) stream."""
+    time.sleep(float(os.environ.get(SLEEP_ENV, "0")))
+    seed = int(task.params["seed"])
+    n_rows = int(task.params.get("n_rows", 40))
+    rng = stream(seed, "test.runner", task.task_id)
+    return pd.DataFrame(
+        {
+            "task_id": np.full(n_rows, task.task_id, dtype=np.int64),
+            "row": np.arange(n_rows, dtype=np.int64),
+            "value_m": rng.standard_normal(n_rows),
+            "flag": rng.random(n_rows) < 0.5,
+            "label": [f"t{task.task_id}-r{i}" for i in range(n_rows)],
+        }
+    )
+
+
+def reference_table(tasks: list[TaskSpec]) -> pd.DataFrame:
+    """What a run over ``tasks`` must collect to, built without the runner."""
+    return pd.concat([seeded_table(t) for t in tasks], ignore_index=True)
+
+
+def must_not_run(task: TaskSpec) -> pd.DataFrame:
+    """A task function for reruns that must skip everything."""
+    raise AssertionError(f"task {task.task_id} was run again")
+
+
+def fails_at(task: TaskSpec) -> pd.DataFrame:
+    """Like :func:`seeded_table` but raises for the task id ``params['fail_id']``."""
+    if task.task_id == task.params["fail_id"]:
+        raise RuntimeError(f"planted failure in task {task.task_id}")
+    return seeded_table(task)
+
+
+def thread_report(task: TaskSpec) -> pd.DataFrame:
+    """The thread settings a task sees on its worker."""
+    import torch
+
+    env = {var: os.environ.get(var, "") for var in ("OMP_NUM_THREADS", "MKL_NUM_THREADS")}
+    # The environment the process was started with (BLAS reads it when numpy is imported, which
+    # may precede any change made inside the process).
+    initial = {}
+    with contextlib.suppress(OSError):
+        raw = Path("/proc/self/environ").read_bytes().split(b"\0")
+        initial = dict(item.decode().split("=", 1) for item in raw if b"=" in item)
+    return pd.DataFrame(
+        {
+            "task_id": [task.task_id],
+            "pid": [os.getpid()],
+            "torch_threads": [torch.get_num_threads()],
+            "omp_num_threads": [env["OMP_NUM_THREADS"]],
+            "mkl_num_threads": [env["MKL_NUM_THREADS"]],
+            "omp_num_threads_at_start": [initial.get("OMP_NUM_THREADS", "")],
+        }
+    )
+
+
+def make_tasks(n_tasks: int, seed: int, n_rows: int = 40) -> list[TaskSpec]:
+    """``n_tasks`` seeded-table tasks."""
+    return [TaskSpec(i, "test.seeded", {"seed": seed, "n_rows": n_rows}) for i in range(n_tasks)]
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Driver: ``RUN_DIR N_TASKS SEED SCHEDULER N_WORKERS`` (SCHEDULER: synchronous|local)."""
+    run_dir, n_tasks, seed, scheduler, n_workers = (argv or sys.argv[1:])[:5]
+    result = run_tasks(
+        Path(run_dir),
+        make_tasks(int(n_tasks), int(seed)),
+        seeded_table,
+        fingerprint={"seed": int(seed), "code": "test"},
+        scheduler=None if scheduler == "local" else scheduler,
+        n_workers=int(n_workers),
+        progress=False,
+    )
+    print(json.dumps({"n_run": result.n_run, "n_skipped": result.n_skipped}))
