@@ -1,7 +1,7 @@
 """Reproducible random streams (SPEC 1, DESIGN decision 3).
 
 Every random quantity is drawn from a stream keyed by (run seed, purpose, keys...), built with
-numpy's SeedSequence and the counter-based Philox generator, so the same seed gives the same
+numpy's SeedSequence and the PCG64DXSM generator, so the same seed gives the same
 numbers whatever the batch size, the number of workers or the order of work.  In: a seed, a
 purpose name and integer keys (tile id, observation id, ...).  Out: ``numpy.random.Generator``.
 """
@@ -39,4 +39,4 @@ def stream(seed: int, purpose: str, *keys: int) -> np.random.Generator:
     *keys : int
         Further keys, e.g. tile id and observation id.
     """
-    return np.random.Generator(np.random.Philox(seed_sequence(seed, purpose, *keys)))
+    return np.random.Generator(np.random.PCG64DXSM(seed_sequence(seed, purpose, *keys)))
