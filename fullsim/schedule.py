@@ -403,6 +403,8 @@ def read_schedule(sched_dir):
     missing = [n for n in SCHEDULE_FILES if not (d / n).is_file()]
     if missing:
         raise FileNotFoundError(f"schedule directory {str(d)!r} lacks {', '.join(missing)}")
-    out = {n.split(".")[0].replace("schedule_", "obs_"): read_parquet(d / n) for n in SCHEDULE_FILES}
+    out = {
+        n.split(".")[0].replace("schedule_", "obs_"): read_parquet(d / n) for n in SCHEDULE_FILES
+    }
     out["meta"] = read_provenance(d / "schedule_apriori.parquet")
     return out

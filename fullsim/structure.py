@@ -77,10 +77,14 @@ class StructureState(NamedTuple):
         Current estimate of the fiducial positions in the kite-fixed body frame, metres.
     gain : Tensor[3N, M] or Tensor[B, 3N, M]
         Gauss-Newton gain (zero rows for the fixed coordinates), shared or per observation.
+    lengths_m : Tensor[B, M] or None
+        Gauge lengths of ``positions_m`` (kept from the closure computation, so the next step
+        does not recompute them).
     """
 
     positions_m: Tensor
     gain: Tensor
+    lengths_m: Tensor | None = None
 
 
 class StructureSolver:
@@ -179,16 +183,19 @@ class StructureSolver:
         """
         x = state.positions_m
         gain_t = state.gain.transpose(-1, -2)
+        lengths = state.lengths_m
         for _ in range(n_iter):
-            resid = gauge_meas_m - self.lengths(x)
+            resid = gauge_meas_m - (self.lengths(x) if lengths is None else lengths)
+            lengths = None
             if gain_t.dim() == 2:
                 dx = resid @ gain_t
             else:
                 dx = (resid[:, None, :] @ gain_t)[:, 0]
             x = x + dx.view_as(x)
-        post = gauge_meas_m - self.lengths(x)
+        lengths = self.lengths(x)
+        post = gauge_meas_m - lengths
         closure = torch.sqrt(torch.mean(post * post, dim=-1))
-        return state._replace(positions_m=x), x, closure
+        return state._replace(positions_m=x, lengths_m=lengths), x, closure
 
     def formal_covariance(self, sigma_m: float) -> Tensor:
         """Formal covariance ``[3N, 3N]`` (m²) for white gauge noise σ at the design gain.

@@ -21,9 +21,7 @@ app = typer.Typer(
     help="SIMsim: end-to-end simulator of a space astrometric interferometer.",
 )
 
-ConfigOpt = Annotated[
-    Path | None, typer.Option("--config", help="TOML run file (configs/*.toml).")
-]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", help="TOML run file (configs/*.toml).")]
 OutOpt = Annotated[Path, typer.Option("--out", help="Output directory.")]
 SeedOpt = Annotated[
     int | None, typer.Option("--seed", help="Run seed (default: run.seed of the config).")
@@ -94,6 +92,147 @@ def schedule(config: ConfigOpt = None, out: OutOpt = Path("out/schedule"), seed:
         f"{s['position_angle_coverage']:.2f}, {s['wall_s']:.1f} s\n"
         f"  written to {out}/ (catalog_*.parquet, schedule_*.parquet, config.toml, "
         f"summary.json, sky.png)"
+    )
+
+
+@app.command()
+def run(
+    fidelity: Annotated[str, typer.Option("--fidelity", help="full (1 kHz) or fast (surrogate).")],
+    schedule: Annotated[Path, typer.Option("--schedule", help="Schedule directory.")],
+    config: ConfigOpt = None,
+    out: OutOpt = Path("out/run"),
+    seed: SeedOpt = None,
+    tiles: Annotated[
+        str | None, typer.Option("--tiles", help="Tile selection, e.g. 0-9,15 (default: all).")
+    ] = None,
+    device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
+    batch: Annotated[int, typer.Option("--batch", help="Observations per batch.")] = 64,
+    diagnostics: Annotated[
+        bool, typer.Option("--diagnostics", help="Also write readouts/closure/fringes tables.")
+    ] = False,
+    scheduler: Annotated[
+        str | None,
+        typer.Option("--scheduler", help="Dask scheduler address, or 'synchronous'."),
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="Workers of the embedded cluster.")
+    ] = None,
+    force: Annotated[
+        bool, typer.Option("--force", help="Discard an earlier run with another config/seed.")
+    ] = False,
+):
+    """Run the scheduled observations through a simulator; write delays.parquet (SPEC 11)."""
+    from studies.mission import parse_tiles, run_mission
+    from studies.runner import RunDirError
+
+    if config is None and (schedule / "config.toml").is_file():
+        config = schedule / "config.toml"
+    cfg, seed = resolve(config, seed)
+    try:
+        sel = parse_tiles(tiles)
+        s = run_mission(
+            cfg,
+            seed,
+            fidelity,
+            schedule,
+            out,
+            tiles=sel,
+            device=device,
+            batch=batch,
+            diagnostics=diagnostics,
+            scheduler=scheduler,
+            n_workers=workers,
+            overwrite=force,
+        )
+    except (ValueError, RunDirError) as exc:
+        fail(str(exc))
+    rate = (
+        f"{s['obs_ms_per_s']:.0f} observation-ms/s"
+        if fidelity == "full"
+        else f"{s['obs_steps_per_s']:.0f} observation-steps/s"
+    )
+    typer.echo(
+        f"{fidelity}sim: {s['n_observations']} observations ({s['n_lock_loss']} with lock loss) "
+        f"in {s['wall_s']:.1f} s, {rate}, device {s['device']}, batch {s['batch']}\n"
+        f"  written to {out}/ (delays.parquet, summary.json, config.toml"
+        + (", readouts/closure/fringes.parquet" if diagnostics else "")
+        + ")"
+    )
+
+
+def runner_map(run_dir: Path, fingerprint: dict, scheduler, workers, desc: str):
+    """A ``map_tasks(tasks, func)`` over the parallel, resumable runner (for calibrate)."""
+    from studies.runner import TaskSpec, collect, run_tasks
+
+    def map_tasks(tasks, func):
+        specs = [TaskSpec(task_id=t["task_id"], kind=t["kind"], params=t["params"]) for t in tasks]
+        run_tasks(run_dir, specs, func, fingerprint=fingerprint, scheduler=scheduler,
+                  n_workers=workers, desc=desc, overwrite=True)  # fmt: skip
+        return [collect(run_dir)]
+
+    return map_tasks
+
+
+@app.command()
+def calibrate(
+    config: ConfigOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="Calibration file to write (JSON).")
+    ] = None,
+    seed: SeedOpt = None,
+    mags: Annotated[str, typer.Option("--mags", help="Science magnitudes.")] = "7,8,9,10,11,12",
+    n_per_mag: Annotated[int, typer.Option("--n-per-mag", help="Observations each.")] = 8,
+    batch: Annotated[int, typer.Option("--batch", help="Observations per task.")] = 8,
+    scheduler: Annotated[str | None, typer.Option("--scheduler")] = None,
+    workers: Annotated[int | None, typer.Option("--workers")] = None,
+    show: Annotated[
+        bool, typer.Option("--show", help="Print the calibration in use as JSON and exit.")
+    ] = False,
+    file: Annotated[
+        Path | None, typer.Option("--file", help="With --show: the file (default: shipped).")
+    ] = None,
+):
+    """Recalibrate the surrogate's white-light law from full-simulator runs (SPEC 14)."""
+    import json as _json
+
+    from fastsim.law import DEFAULT_CALIBRATION, REQUIRED_FIELDS, load_law
+
+    if show:
+        try:
+            _, rec = load_law(file)
+        except ValueError as exc:
+            fail(str(exc))
+        keys = list(REQUIRED_FIELDS) + ["chi2_reduced", "magnitudes", "wall_s"]
+        shown = {k: rec[k] for k in keys if k in rec}
+        shown["file"] = str(file or DEFAULT_CALIBRATION)
+        typer.echo(_json.dumps(shown, indent=2))
+        return
+    from calibrate.core import run_calibration
+    from fullsim.provenance import code_version, command_line
+
+    cfg, seed = resolve(config, seed)
+    try:
+        mag_list = [float(x) for x in mags.split(",") if x.strip()]
+    except ValueError:
+        fail(f"--mags {mags!r}: expected comma-separated magnitudes, e.g. 7,8,9,10,11,12")
+    out = out or Path("out/calibration/white_light_calibration.json")
+    out.parent.mkdir(parents=True, exist_ok=True)
+    run_dir = out.with_suffix(".run")
+    fp = {"seed": seed, "stage": "calibrate", "mags": mag_list, "n_per_mag": n_per_mag}
+    try:
+        rec = run_calibration(
+            cfg, seed, out, magnitudes=mag_list, n_per_mag=n_per_mag, batch=batch,
+            map_tasks=runner_map(run_dir, fp, scheduler, workers, "calibration batches"),
+            command=command_line(), plot_path=out.with_suffix(".png"),
+            code_version=code_version(),
+        )  # fmt: skip
+    except ValueError as exc:
+        fail(str(exc))
+    typer.echo(
+        f"white-light law: A = {rec['A_nm']:.4f} ± {rec['A_err_nm']:.4f} nm, "
+        f"B = {rec['B']:.4f} ± {rec['B_err']:.4f}, C = {rec['C']:.4f} ± {rec['C_err']:.4f} "
+        f"(χ²/dof {rec['chi2_reduced']:.2f}) from {rec['n_observations']} observations in "
+        f"{rec['wall_s']:.0f} s\n  written to {out} and {out.with_suffix('.png')}"
     )
 
 

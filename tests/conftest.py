@@ -13,6 +13,13 @@ ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
 
 
+def pytest_configure(config):
+    """One torch thread: the kernels are batched, and two cores are shared with BLAS."""
+    import torch
+
+    torch.set_num_threads(1)
+
+
 def pytest_collection_modifyitems(config, items):
     """Skip `gpu` tests where CUDA is absent."""
     try:

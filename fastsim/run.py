@@ -1,0 +1,128 @@
+"""The surrogate's driver (SimSIMsim, SPEC 12): the same GEN and DP at a step τ, with one PERT.
+
+In: as :func:`fullsim.run.simulate_batch` (configuration, seed, true and a-priori schedule
+rows, guide magnitudes) plus the white-light law (:mod:`fastsim.law`).  Out: the same
+:class:`fullsim.run.BatchResult` with rows in the same delay-file schema.
+
+Everything but the white-light process is fullsim's code, called unchanged: the batch set-up,
+GEN (one sub-step per step, every quantity a τ average), the metrology errors (white errors
+scaled by 1/√(τ / 1 ms); random walks and fixed errors unchanged), DP steps 1–4 and the
+delay table.  The PERT step replaces WHITE, WHPERT's detector part and FRING: the measured
+guide and science delays are the true delays plus the delay-line metrology errors plus one
+white error of σ_wl(m, τ).  There are no fringes and no feed-forward loop.  The lead-in is
+``instrument.lead_in_ms`` rounded up to whole steps (at least one), so the structure solution
+has converged when the integration starts.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pandas as pd
+import torch
+
+from fastsim.law import WhiteLightLaw, load_law
+from fullsim.config import Config
+from fullsim.dp import regularised_delay
+from fullsim.gen import gen_step
+from fullsim.noise import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS
+from fullsim.run import BatchResult, Processing, delay_table, metrology, prepare_batch
+
+__all__ = ["simulate_batch_fast", "fast_steps"]
+
+
+def fast_steps(cfg: Config) -> tuple[int, int, int]:
+    """(τ ms, lead-in steps, integration steps) of the surrogate for a configuration."""
+    tau = int(round(cfg.fastsim.step_ms))
+    lead = max(1, -(-cfg.instrument.lead_in_ms // tau))
+    integ = int(round(cfg.schedule.integration_s * 1000.0)) // tau
+    if integ < 2:
+        raise ValueError(
+            f"fastsim.step_ms = {tau}: fewer than two steps per integration of "
+            f"schedule.integration_s = {cfg.schedule.integration_s} s"
+        )
+    return tau, lead, integ
+
+
+def simulate_batch_fast(
+    cfg: Config,
+    seed: int,
+    rows_true: pd.DataFrame,
+    rows_apriori: pd.DataFrame,
+    guide_mag: np.ndarray,
+    device: str | torch.device = "cpu",
+    all_tile_starts_s: np.ndarray | None = None,
+    law: WhiteLightLaw | None = None,
+) -> BatchResult:
+    """Run a batch of observations through the surrogate at step τ = ``fastsim.step_ms``.
+
+    Parameters
+    ----------
+    cfg, seed, rows_true, rows_apriori, guide_mag, device, all_tile_starts_s
+        As in :func:`fullsim.run.simulate_batch`.
+    law : WhiteLightLaw, optional
+        The white-light law; default: loaded from ``fastsim.calibration_file`` or the shipped
+        calibration.
+
+    Returns
+    -------
+    BatchResult
+        ``obs_ms`` counts observation-steps (of τ) here.
+    """
+    if law is None:
+        law = load_law(cfg.fastsim.calibration_file or None)[0]
+    tau, lead, integ = fast_steps(cfg)
+    # The span starts ``lead`` steps before the integration; the walk anchors follow it.
+    cfg_run = cfg.with_overrides(instrument={"lead_in_ms": lead * tau})
+    su = prepare_batch(
+        cfg_run, seed, rows_true, rows_apriori, device, all_tile_starts_s,
+        step_ms=float(tau), n_sub=1, noise_prefix="fast",
+    )  # fmt: skip
+    dev, B = su.device, su.B
+    n_steps = lead + integ
+    scale = 1.0 / math.sqrt(tau)
+    sig_wl = su.tensor(
+        np.stack(
+            [
+                law.sigma_m(su.mag_sci, tau),
+                law.sigma_m(guide_mag[:, 0], tau),
+                law.sigma_m(guide_mag[:, 1], tau),
+            ],
+            axis=1,
+        )
+    )
+    proc = Processing(su, su.sig_roll * scale)
+    dreg = torch.zeros(B, integ, dtype=torch.float64, device=dev)
+    true_reg = torch.zeros(B, integ, dtype=torch.float64, device=dev)
+    clos_max = torch.zeros(B, dtype=torch.float64, device=dev)
+    per_block = max(1, WALK_KNOT_MS // tau)
+    nz = su.noise
+    for j0 in range(0, n_steps, per_block):
+        k = min(per_block, n_steps - j0)
+        z_gauge = nz.draw("gauge", (k, N_GAUGE))
+        z_line = nz.draw("line", (k, N_LINES))
+        z_roll = nz.draw("roll", (k,))
+        z_wl = nz.draw("white_light", (k, 3))
+        su.walk.advance((j0 + k) * tau * 1e-3, nz.draw("walk", (N_WALK,)))
+        for i in range(k):
+            j = j0 + i
+            g = gen_step(su.static, j, su.geometry)
+            d_true = g.delay_m[:, 0, :3]
+            # PERT: the delay line sits on the true delay; measured = metrology + white light.
+            gauge_meas, line_meas, roll_meas = metrology(
+                su, g.gauge_m, d_true, g.roll_rad, su.walk.at((j + 0.5) * tau * 1e-3),
+                z_gauge[:, i], z_line[:, i], z_roll[:, i], white_scale=scale,
+            )  # fmt: skip
+            measured = line_meas + sig_wl * z_wl[:, i]
+            d_exp, closure = proc.step(gauge_meas, measured[:, 1:], roll_meas)
+            clos_max = torch.maximum(clos_max, closure)
+            if j >= lead:
+                # ⟨d_line,meas⟩ + δd_wl − ⟨d_expected⟩ over one step, then + B_reg·S_cat.
+                diff = (line_meas[:, 0] - d_exp) + sig_wl[:, 0] * z_wl[:, i, 0]
+                dreg[:, j - lead] = regularised_delay(diff, 0.0, su.breg_dot_scat)
+                true_reg[:, j - lead] = g.delay_m[:, 0, 0] - g.delay_m[:, 0, 3]
+    good = torch.ones(B, integ, dtype=torch.bool, device=dev)
+    zeros = torch.zeros(B, dtype=torch.int64, device=dev)
+    out = delay_table(su, dreg, good, true_reg.mean(-1), zeros, zeros, clos_max)
+    return BatchResult(out, obs_ms=B * n_steps, extra={"tau_ms": tau})

@@ -1,0 +1,150 @@
+"""Step 5, DP (SPEC 6, 10): feed-forward predictor, delay-line emulation and regularisation.
+
+The structure, baseline and attitude kernels of DP steps 1-4 are in :mod:`fullsim.structure`;
+this module holds what runs around them each millisecond:
+
+- :class:`Predictor` — the linear window predictor of SPEC 6 for any number of channels: every
+  W ms the means of the last two complete windows (centres t₁ < t₂) are extrapolated linearly
+  for the next W ms; before two windows exist the latest value is held.
+- :class:`DelayLines` — the delay-line setting d_line = d_pred − d_bias with the fringe
+  acquisition of SPEC 6 (placed at the true delay plus N(0, 25 nm) in the first millisecond of
+  the lock; d_bias fixed at the first fed-forward millisecond).
+- :func:`regularised_delay` — d_reg = ⟨d_line,meas⟩ + δd + B_reg·S_cat − ⟨d_expected⟩.
+- :func:`average_readouts` — the reported delay and its formal error over the good readouts.
+
+In: per-millisecond tensors ``[B, C]``.  Out: predictions, settings and delays ``[B, C]``.
+Times are milliseconds from the start of the simulated span (small numbers keep precision).
+"""
+
+from __future__ import annotations
+
+import torch
+from torch import Tensor
+
+__all__ = ["Predictor", "DelayLines", "regularised_delay", "average_readouts"]
+
+
+class Predictor:
+    """Linear two-window predictor (SPEC 6), batched over observations and channels.
+
+    Parameters
+    ----------
+    batch, channels : int
+        Shape ``[B, C]`` of the predicted quantity.
+    window_ms : int
+        Window length W, milliseconds.
+    device : torch.device
+    """
+
+    def __init__(self, batch: int, channels: int, window_ms: int, device) -> None:
+        z = torch.zeros(batch, channels, dtype=torch.float64, device=device)
+        self.window_ms = int(window_ms)
+        self.acc = z.clone()
+        self.count = 0
+        self.latest = z.clone()
+        self.m1 = z.clone()
+        self.m2 = z.clone()
+        self.c1 = 0.0
+        self.c2 = 0.0
+        self.n_windows = 0
+        self.have_value = False
+
+    def update(self, value: Tensor, ms: int) -> None:
+        """Add the value of millisecond ``ms`` (the windows are aligned to ``ms = 0``)."""
+        self.acc = self.acc + value
+        self.count += 1
+        self.latest = value
+        self.have_value = True
+        if self.count == self.window_ms:
+            self.m1, self.c1 = self.m2, self.c2
+            self.m2 = self.acc / self.window_ms
+            # Centre of the window [ms − W + 1, ms] in millisecond-centre time.
+            self.c2 = ms + 1.0 - 0.5 * self.window_ms
+            self.n_windows += 1
+            self.acc = torch.zeros_like(self.acc)
+            self.count = 0
+
+    def predict(self, t_ms: float) -> Tensor:
+        """Prediction at time ``t_ms`` (ms from the span start), ``[B, C]``."""
+        if not self.have_value:
+            raise RuntimeError("the predictor has no value yet")
+        if self.n_windows < 2:
+            return self.latest
+        slope = (self.m2 - self.m1) / (self.c2 - self.c1)
+        return self.m1 + (t_ms - self.c1) * slope
+
+
+class DelayLines:
+    """Delay-line settings with fringe acquisition (SPEC 6) for ``C`` interferometers.
+
+    Call :meth:`acquire` in the first millisecond of the lock, then :meth:`set` with the
+    predictor's value in every later millisecond; the first call of :meth:`set` fixes d_bias.
+    """
+
+    def __init__(self) -> None:
+        self.bias: Tensor | None = None
+        self.first: Tensor | None = None
+
+    def acquire(self, true_delay_m: Tensor, offset_m: Tensor) -> Tensor:
+        """Setting of the first millisecond: the true delay plus the acquisition offset."""
+        self.first = true_delay_m + offset_m
+        self.bias = None
+        return self.first
+
+    def set(self, predicted_m: Tensor) -> Tensor:
+        """Setting d_line = d_pred − d_bias; d_bias = d_pred − first setting on the first call."""
+        if self.first is None:
+            raise RuntimeError("acquire() must come first")
+        if self.bias is None:
+            self.bias = predicted_m - self.first
+        return predicted_m - self.bias
+
+
+def regularised_delay(
+    mean_line_minus_expected_m: Tensor, delta_wl_m: Tensor, breg_dot_scat_m: Tensor
+) -> Tensor:
+    """d_reg = ⟨d_line,meas⟩ + δd_white_light + B_reg·S_catalog − ⟨d_expected⟩ (SPEC 10).
+
+    The caller accumulates ⟨d_line,meas − d_expected⟩ millisecond by millisecond: the two
+    large terms (~1 m) are differenced before they are summed, so the result keeps picometre
+    resolution; the white-light residual (nm) and the regularisation reference (m) are added
+    last.
+
+    Parameters
+    ----------
+    mean_line_minus_expected_m : Tensor[...]
+        Mean over the readout of the measured delay-line length minus the expected delay, m.
+    delta_wl_m : Tensor[...]
+        White-light residual delay of the readout, m.
+    breg_dot_scat_m : Tensor[...]
+        B_reg·S_catalog, m.
+    """
+    return breg_dot_scat_m + (mean_line_minus_expected_m + delta_wl_m)
+
+
+def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """Reported delay, formal error and count over the good readouts (SPEC 10).
+
+    Parameters
+    ----------
+    d_reg_m : Tensor[B, R]
+        Regularised delays of the readouts, metres (anything where ``good`` is False).
+    good : Tensor[B, R], bool
+        Readouts to use (taken, not lost in a lock loss).
+
+    Returns
+    -------
+    delay_m, sigma_m : Tensor[B]
+        Mean of the good d_reg and std(d_reg, ddof=1)/√n (NaN where n < 2).
+    n : Tensor[B], int64
+    """
+    g = good.to(torch.float64)
+    n = g.sum(-1)
+    # Average the offsets from the first readout: d_reg ~ 1 m, its scatter ~ nm.
+    ref = d_reg_m[:, :1]
+    dev = torch.where(good, d_reg_m - ref, 0.0)
+    mean_dev = dev.sum(-1) / n
+    var = (torch.where(good, dev - mean_dev[:, None], 0.0) ** 2).sum(-1) / (n - 1)
+    sigma = torch.sqrt(var / n)
+    sigma = torch.where(n >= 2, sigma, torch.nan)
+    return ref[:, 0] + mean_dev, sigma, n.to(torch.int64)

@@ -1,0 +1,181 @@
+"""Step 1, GEN (SPEC 4-5): truth of a vibrating, rocking spacecraft at every PZT sub-step.
+
+In: the static truth of a batch of observations (:class:`GenStatic`: scheduled attitude, true
+star directions in the scheduled body frame, as-built structure, vibration frequencies and
+phases, rocking amplitude) and a millisecond index.  Out (:class:`GenOut`): the true geometric
+delays of the three interferometers and of the catalog direction at the sub-step midpoints,
+the millisecond means of the 38 gauge lengths and of the roll angle.
+
+Truth directions are held fixed over an observation at their value of date at mid-time: over
+30 s a star moves by at most ~10⁻⁵ µas through proper motion and parallax, far below
+anything the simulator resolves (docs/model.md).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import NamedTuple
+
+import torch
+from torch import Tensor
+
+from fullsim.spacecraft import SIM_CLASSIC, Geometry, gauge_lengths, rocking_angles
+
+__all__ = [
+    "GenStatic",
+    "GenOut",
+    "gen_step",
+    "vibration_mean_factor",
+    "vibration_interval_factor",
+    "rotate_rows_small",
+]
+
+
+class GenStatic(NamedTuple):
+    """Per-batch truth that does not change within an observation.
+
+    Attributes
+    ----------
+    t0_tile_s : Tensor[B]
+        Start of the simulated span (lead-in) relative to the tile start, seconds.
+    s_body : Tensor[B, 4, 3]
+        Unit directions in the scheduled body frame, R_schedᵀ S, of the science star, guide A,
+        guide B (true) and the science star's catalog direction (for the truth of d_reg).
+    positions_m : Tensor[N, 3]
+        As-built fiducial positions (body frame), metres.
+    vib_freq_hz : Tensor[N, 3]
+        Vibration frequency of every fiducial coordinate, Hz.
+    vib_phase_rad : Tensor[B, N, 3]
+        Vibration phases of each observation's tile, radians.
+    vib_amplitude_m : float
+        Vibration amplitude, metres.
+    rock_amplitude_rad : float
+        Rocking peak angle, radians.
+    rock_slot_s : float
+        Rocking slot length, seconds.
+    n_sub : int
+        Sub-steps per step.
+    step_s : float
+        Step length, seconds (1 ms in the full simulator, τ in the surrogate).
+    vib_sub_factor : Tensor[N, 3]
+        Factor on the vibration at each sub-step midpoint: 1 for instantaneous values (full
+        simulator), the mean of the sinusoid over a sub-step for the surrogate, whose one
+        sub-step stands for the whole τ step.
+    vib_mean_factor : Tensor[N, 3]
+        Factor giving the step mean of the vibration seen by the gauges from its value at the
+        step centre.
+    """
+
+    t0_tile_s: Tensor
+    s_body: Tensor
+    positions_m: Tensor
+    vib_freq_hz: Tensor
+    vib_phase_rad: Tensor
+    vib_amplitude_m: float
+    rock_amplitude_rad: float
+    rock_slot_s: float
+    n_sub: int
+    step_s: float
+    vib_sub_factor: Tensor
+    vib_mean_factor: Tensor
+
+
+class GenOut(NamedTuple):
+    """Truth of one millisecond.
+
+    Attributes
+    ----------
+    delay_m : Tensor[B, n_sub, 4]
+        True geometric delays (R_true B_true)·S at each sub-step midpoint for the science,
+        guide A, guide B interferometers and (science baseline) the catalog direction, metres.
+    gauge_m : Tensor[B, 38]
+        Gauge lengths of the step-mean positions, metres.
+    roll_rad : Tensor[B]
+        True roll relative to the scheduled attitude, mean over the sub-steps, radians.
+    """
+
+    delay_m: Tensor
+    gauge_m: Tensor
+    roll_rad: Tensor
+
+
+def vibration_mean_factor(freq_hz: Tensor, n_sub: int, step_s: float) -> Tensor:
+    """Mean of a unit sinusoid over the ``n_sub`` sub-step midpoints of a step of ``step_s``,
+    relative to its value at the step centre: sin(S ω h/2) / (S sin(ω h/2)), h = step/S."""
+    half = math.pi * freq_hz * (step_s / n_sub)
+    return torch.sin(n_sub * half) / (n_sub * torch.sin(half))
+
+
+def vibration_interval_factor(freq_hz: Tensor, length_s: float) -> Tensor:
+    """Mean of a unit sinusoid over an interval of ``length_s`` relative to its centre value,
+    sin(ω L/2) / (ω L/2) (the surrogate's step average)."""
+    x = math.pi * freq_hz * length_s
+    return torch.sin(x) / x
+
+
+def rotate_rows_small(v: Tensor, theta: Tensor) -> Tensor:
+    """Rᵀ v for the rotation R of rotation vector ``theta``, exact for |θ| ≲ 10⁻⁴ rad.
+
+    Parameters
+    ----------
+    v : Tensor[..., 3]
+        Vectors (broadcast against ``theta``).
+    theta : Tensor[..., 3]
+        Rotation vectors, radians.
+
+    Notes
+    -----
+    Rodrigues' formula for the rotation by −θ: v cos θ − (θ × v) sin θ/θ + θ (θ·v)(1 − cos θ)/θ²,
+    with the series cos θ = 1 − θ²/2, sin θ/θ = 1 − θ²/6, (1 − cos θ)/θ² = 1/2 − θ²/24; the
+    dropped θ⁴ terms are below 10⁻²⁰ for the arcsecond rocking (far below float64 rounding).
+    A single-axis rotation, as in the rocking, is the rotation of its rotation vector.
+    """
+    tx, ty, tz = theta[..., 0:1], theta[..., 1:2], theta[..., 2:3]
+    vx, vy, vz = v[..., 0:1], v[..., 1:2], v[..., 2:3]
+    t2 = tx * tx + ty * ty + tz * tz
+    dot = tx * vx + ty * vy + tz * vz
+    cross = torch.cat([ty * vz - tz * vy, tz * vx - tx * vz, tx * vy - ty * vx], dim=-1)
+    return v * (1.0 - 0.5 * t2) - cross * (1.0 - t2 / 6.0) + theta * (dot * (0.5 - t2 / 24.0))
+
+
+def gen_step(static: GenStatic, step: int, geometry: Geometry = SIM_CLASSIC) -> GenOut:
+    """Truth at the sub-step midpoints of step ``step`` of the simulated span.
+
+    Notes
+    -----
+    R_true = R_sched R_rock, so a direction in the true body frame is R_rockᵀ (R_schedᵀ S); in
+    row-vector form ``s @ R_rock``.  Positions are the as-built table plus the corner-cube
+    vibration; baselines B = x_end − x_start of the true positions at every sub-step.  The
+    gauges see the step mean of the positions: the mean of a sinusoid is its value at the
+    centre times :attr:`GenStatic.vib_mean_factor`; using the lengths of the mean positions
+    instead of the mean of the lengths is exact to second order in the nm vibration
+    (~10⁻¹⁸ m).
+    """
+    dev = static.t0_tile_s.device
+    n_sub = static.n_sub
+    frac = (torch.arange(n_sub, dtype=torch.float64, device=dev) + 0.5) / n_sub
+    t_c = static.t0_tile_s + (step + 0.5) * static.step_s  # [B]
+    t = static.t0_tile_s[:, None] + (step + frac) * static.step_s  # [B, S]
+    ang = rocking_angles(t, static.rock_amplitude_rad, static.rock_slot_s)  # [B, S, 3]
+    s_true = rotate_rows_small(static.s_body[:, None], ang[:, :, None, :])  # [B, S, 4, 3]
+    b_idx = torch.as_tensor(geometry.baseline_array, device=dev)
+    pos0 = static.positions_m
+    base0 = pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]]
+    if static.vib_amplitude_m > 0.0:
+        w = (2.0 * math.pi) * static.vib_freq_hz  # [N, 3]
+        # Sub-step vibration of the baseline end points only: [start, end] per interferometer.
+        ends = b_idx.reshape(-1)
+        arg = t[:, :, None, None] * w[ends] + static.vib_phase_rad[:, None, ends]  # [B, S, 6, 3]
+        vib = (static.vib_amplitude_m * static.vib_sub_factor[ends]) * torch.sin(arg)
+        base = base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
+        pos_mean = pos0 + (static.vib_amplitude_m * static.vib_mean_factor) * torch.sin(
+            t_c[:, None, None] * w + static.vib_phase_rad
+        )
+    else:
+        base = base0.expand(t.shape[0], n_sub, -1, -1)
+        pos_mean = pos0.expand(t.shape[0], -1, -1)
+    # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
+    base4 = torch.cat([base, base[:, :, :1]], dim=2)
+    delay = (base4 * s_true).sum(-1)  # [B, S, 4]
+    gauges = gauge_lengths(pos_mean, geometry)
+    return GenOut(delay, gauges, ang[..., 0].mean(dim=1))

@@ -1,0 +1,248 @@
+"""Step 3, WHPERT's random inputs (SPEC 8): keyed per-observation streams, random walks, fixed
+errors and the field-dependent delay-line calibration error (SPEC 15.1).
+
+In: the run seed, the configuration's error section, the observations of a batch (ids, tiles,
+times, field offsets).  Out: blocks of standard normals per observation and millisecond
+(tensors ``[B, K, ...]``), random-walk values at any millisecond, the fixed delay-line zero
+points and the per-observation uncalibrated error.  The detector part of WHPERT (Poisson
+photons, readout noise) is applied in :mod:`fullsim.white` from normals drawn here.
+
+Reproducibility: each observation has its own generator per purpose (``stream(seed,
+"white.<purpose>", obs_id)``), advanced block by block in time, so an observation's numbers do
+not depend on the batch it runs in, and switching one error off leaves the others' numbers
+unchanged.
+
+Random walks (choice, also in docs/model.md): per channel (38 gauges, 3 delay lines), the walk
+is Brownian with variance σ_w² Δt / T_w (σ_w = 0.8 nm, T_w = 5 h), zero at each tile start.
+Its values at the start and the end of every scheduled slot of the tile are drawn first, in
+time order, from a per-tile stream (so consecutive observations of a tile connect whatever the
+batching); inside an observation the walk is an exact Brownian bridge between those anchors on
+knots every ``walk_knot_ms`` (100 ms), interpolated linearly in between.  The omitted wander
+below the knot spacing is σ_w √(0.1 s / 5 h) ≈ 2 pm.  In the ``mission`` mode a mission-long
+walk, continuous across tiles, is added: its value at each tile start is the running sum over
+earlier tiles of their end values plus the gap increments.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from fullsim.rng import stream
+
+__all__ = [
+    "N_WALK",
+    "ObsNoise",
+    "delay_line_zero_points_m",
+    "walk_anchors",
+    "uncalibrated_error_m",
+    "RandomField",
+]
+
+N_GAUGE = 38
+N_LINES = 3
+N_WALK = N_GAUGE + N_LINES
+WALK_KNOT_MS = 100
+
+
+def delay_line_zero_points_m(seed: int, sigma_m: float) -> np.ndarray:
+    """Fixed zero points of the three delay-line metrologies ``[3]`` (science, guide A, B)."""
+    return stream(seed, "delay_line.zero").normal(0.0, 1.0, N_LINES) * sigma_m
+
+
+def _slot_times(slots: np.ndarray, sched, lead_in_s: float) -> tuple[np.ndarray, np.ndarray]:
+    """Start of the simulated span (lead-in) and end of integration of each slot ; tile time."""
+    per = sched.slew_s + sched.integration_s
+    start = sched.guide_acquisition_s + slots * per + sched.slew_s - lead_in_s
+    return start, start + lead_in_s + sched.integration_s
+
+
+def _tile_end_s(sched) -> float:
+    return sched.guide_acquisition_s + sched.max_targets * (sched.slew_s + sched.integration_s)
+
+
+def _tile_walk(seed: int, tile: int, sched, lead_in_s: float, sigma2_per_s: float) -> np.ndarray:
+    """Anchors ``[max_targets, 2, N_WALK]`` (start, end of each slot) and tile-end value.
+
+    The tile-end value is drawn first so that the mission-mode sum needs only one draw per
+    earlier tile; the slot anchors are then a Brownian bridge from 0 to it, in time order.
+    """
+    g = stream(seed, "walk.tile", tile)
+    t_end = _tile_end_s(sched)
+    w_end = g.standard_normal(N_WALK) * math.sqrt(sigma2_per_s * t_end)
+    s0, s1 = _slot_times(np.arange(sched.max_targets), sched, lead_in_s)
+    times = np.stack([s0, s1], axis=1).reshape(-1)
+    anchors = np.empty((len(times), N_WALK))
+    t_prev, w_prev = 0.0, np.zeros(N_WALK)
+    z = g.standard_normal((len(times), N_WALK))
+    for i, t in enumerate(times):
+        t = max(t, t_prev)
+        frac = (t - t_prev) / (t_end - t_prev) if t_end > t_prev else 1.0
+        mean = w_prev + frac * (w_end - w_prev)
+        var = sigma2_per_s * (t - t_prev) * (t_end - t) / (t_end - t_prev) if t_end > t_prev else 0
+        w_prev = mean + z[i] * math.sqrt(max(var, 0.0))
+        t_prev = t
+        anchors[i] = w_prev
+    return anchors.reshape(sched.max_targets, 2, N_WALK), w_end
+
+
+def walk_anchors(
+    seed: int,
+    tile_ids: np.ndarray,
+    slots: np.ndarray,
+    t_tile_s: np.ndarray,
+    cfg,
+    all_tile_starts_s: np.ndarray | None = None,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Random-walk values at the start and end of each observation's simulated span.
+
+    Parameters
+    ----------
+    seed : int
+        Run seed.
+    tile_ids, slots, t_tile_s : ndarray[B]
+        Tile, slot within the tile and tile start of each observation.
+    cfg : Config
+        Resolved configuration (errors, schedule, instrument sections).
+    all_tile_starts_s : ndarray[n_tiles], optional
+        Start time of every tile of the mission, needed in the ``mission`` walk mode.
+
+    Returns
+    -------
+    start, end : ndarray[B, N_WALK]
+        Walk values (metres) of the 38 gauges then the 3 delay lines.
+    """
+    e = cfg.errors
+    sched = cfg.schedule
+    lead_in_s = cfg.instrument.lead_in_ms * 1e-3
+    scale = np.concatenate(
+        [np.full(N_GAUGE, e.gauge_walk_m), np.full(N_LINES, e.delay_line_walk_m)]
+    )
+    # Work in units of σ_w per √T_w, scaled per channel at the end.
+    sigma2_per_s = 1.0 / e.walk_reference_s
+    start = np.empty((len(tile_ids), N_WALK))
+    end = np.empty((len(tile_ids), N_WALK))
+    cache: dict[int, np.ndarray] = {}
+    for i, (tile, slot) in enumerate(zip(tile_ids.tolist(), slots.tolist(), strict=True)):
+        if tile not in cache:
+            cache[tile] = _tile_walk(seed, tile, sched, lead_in_s, sigma2_per_s)[0]
+        start[i], end[i] = cache[tile][slot]
+    if e.walk_mode == "mission":
+        if all_tile_starts_s is None:
+            raise ValueError("errors.walk_mode = 'mission' needs the start time of every tile")
+        offset = _mission_offsets(seed, all_tile_starts_s, sched, lead_in_s, sigma2_per_s)
+        start += offset[tile_ids]
+        end += offset[tile_ids]
+    return start * scale, end * scale
+
+
+def _mission_offsets(seed, tile_starts, sched, lead_in_s, sigma2_per_s) -> np.ndarray:
+    """Mission-walk value at each tile start: sum of earlier tiles' walks and gap increments."""
+    n = len(tile_starts)
+    t_end = _tile_end_s(sched)
+    ends = np.stack([_tile_walk(seed, k, sched, lead_in_s, sigma2_per_s)[1] for k in range(n)])
+    gaps = np.diff(tile_starts) - t_end
+    if (gaps < 0).any():
+        raise ValueError(
+            "tiles overlap: the mission walk needs tiles in time order without overlap"
+        )
+    g = stream(seed, "walk.mission")
+    inc = g.standard_normal((n - 1, N_WALK)) * np.sqrt(sigma2_per_s * gaps)[:, None]
+    out = np.zeros((n, N_WALK))
+    out[1:] = np.cumsum(ends[:-1] + inc, axis=0)
+    return out
+
+
+@dataclass
+class ObsNoise:
+    """Per-observation keyed generators of standard normals for a batch.
+
+    ``draw(name, shape)`` returns the next ``shape`` normals of stream ``white.<name>`` of every
+    observation, stacked as a float64 tensor ``[B, *shape]``; successive calls continue each
+    observation's stream, so blocks drawn in time order give the same numbers whatever the
+    batch.  ``draw_ragged`` draws a different count per observation (science readouts).
+    """
+
+    obs_ids: np.ndarray
+    seed: int
+    device: torch.device
+    prefix: str = "white"
+    _gens: dict = field(default_factory=dict, init=False, repr=False)
+
+    def _streams(self, name: str) -> list[np.random.Generator]:
+        if name not in self._gens:
+            self._gens[name] = [
+                stream(self.seed, f"{self.prefix}.{name}", int(o)) for o in self.obs_ids
+            ]
+        return self._gens[name]
+
+    def acquisition(self) -> np.ndarray:
+        """Standard normals ``[B, 3]`` of the fringe-acquisition offsets (one lock each)."""
+        return np.stack(
+            [stream(self.seed, "acquisition", int(o)).standard_normal(3) for o in self.obs_ids]
+        )
+
+    def draw(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
+        """The next ``shape`` normals of every observation, ``[B, *shape]``."""
+        out = np.empty((len(self.obs_ids), *shape))
+        for b, g in enumerate(self._streams(name)):
+            g.standard_normal(out=out[b])
+        return torch.from_numpy(out).to(self.device)
+
+    def draw_ragged(self, name: str, counts: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:
+        """``counts[b]`` draws of ``shape`` for observation b, zero-padded: ``[B, max, *shape]``."""
+        out = np.zeros((len(self.obs_ids), max(int(counts.max()), 1), *shape))
+        for b, g in enumerate(self._streams(name)):
+            if counts[b]:
+                g.standard_normal(out=out[b, : counts[b]])
+        return torch.from_numpy(out).to(self.device)
+
+
+class RandomField:
+    """A smooth random field g over the unit disk (normalised FoR), zero mean, unit RMS (15.1).
+
+    Random Fourier features: g(x) ∝ Σ_k cos(ω_k·x + φ_k) with ω_k ~ N(0, 1/ℓ²) (a Gaussian
+    covariance of correlation length ℓ), 512 features; the mean and RMS over the disk are
+    measured on a fine grid and removed, so g has zero mean and unit RMS over the FoR.  Drawn
+    once per mission from the stream ``uncalibrated.field``.
+    """
+
+    def __init__(self, seed: int, corr_length: float, n_features: int = 512):
+        g = stream(seed, "uncalibrated.field")
+        self.omega = g.normal(0.0, 1.0 / corr_length, (n_features, 2))
+        self.phi = g.uniform(0.0, 2.0 * np.pi, n_features)
+        n = 401
+        x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
+        inside = x * x + y * y <= 1.0
+        raw = self._raw(x[inside], y[inside])
+        self.mean = raw.mean()
+        self.rms = np.sqrt(np.mean((raw - self.mean) ** 2))
+
+    def _raw(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        arg = np.multiply.outer(x, self.omega[:, 0]) + np.multiply.outer(y, self.omega[:, 1])
+        return np.cos(arg + self.phi).sum(axis=-1)
+
+    def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """g at normalised offsets (x, y), |(x, y)| ≤ 1."""
+        return (self._raw(np.asarray(x), np.asarray(y)) - self.mean) / self.rms
+
+
+def uncalibrated_error_m(
+    cfg, seed: int, offset_az: np.ndarray, offset_el: np.ndarray
+) -> np.ndarray:
+    """Field-dependent science delay-line calibration error per observation (SPEC 15.1), metres.
+
+    cubic: σ_u (δφ_az³ + δθ_el³); random: σ_u g(δφ_az, δθ_el); none: 0.  The offsets are the
+    normalised body-frame offsets of the schedule (``offset_az``, ``offset_el``).
+    """
+    e = cfg.errors
+    if e.uncalibrated_form == "none" or e.uncalibrated_sigma_m == 0.0:
+        return np.zeros(len(offset_az))
+    if e.uncalibrated_form == "cubic":
+        return e.uncalibrated_sigma_m * (offset_az**3 + offset_el**3)
+    return e.uncalibrated_sigma_m * RandomField(seed, e.uncalibrated_corr_length)(
+        offset_az, offset_el
+    )

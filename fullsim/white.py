@@ -1,0 +1,354 @@
+"""Step 2, WHITE (SPEC 7), and the photon/readout part of step 3, WHPERT (SPEC 8).
+
+In: the residual delay δ = d_geometric − d_line of each observation at the midpoint of every
+PZT sub-step (``Tensor[B, n_cells]``, metres), the star's counts per bin per cell per
+millisecond F₀ and the per-bin visibility.  Out: the expected counts of every spectral bin and
+PZT cell (``Tensor[B, n_bins, n_cells]``), and their noisy version (Poisson photons, then
+Gaussian readout noise) drawn from caller-supplied standard normals.
+
+Model (SPEC 7)::
+
+    F_ij = F₀ [1 + V_i sinc(π Δx / λ_i) cos(2π (x̄_j + δ_j) / λ_i)],   sinc(u) = sin(u) / u
+
+with λ_i the centre of spectral bin i, x̄_j the centre of PZT cell j and Δx its width.  The
+sinc is the mean of the fringe over the cell's PZT travel: the PZT moves uniformly through the
+cell while δ_j is held at the sub-step midpoint value.
+
+Choices where SPEC leaves room (also in docs/model.md):
+
+- Co-adding.  A science readout co-adds N_co ramps.  The caller sums the expected counts of the
+  N_co ramps (each with its own δ_j) and draws the noise once on the sum; the Poisson draw of a
+  sum of independent Poisson counts is the Poisson draw of the summed mean, so this is exact.
+- Readout noise of a co-added readout.  SPEC 8 gives N(0, 3 counts) "per cell per readout" and
+  a science readout cadence of N_co ms chosen so that a cell holds >= 30 counts, which only makes
+  sense if the charge of the N_co ramps is accumulated on the chip (synchronously with the PZT)
+  and read once: variance σ_r² per cell per readout, ``n_reads = 1``.  Digital co-adding of
+  N_co separate 1 ms reads (variance N_co σ_r²) is available as ``n_reads = N_co``.
+- Photon noise off: the expected counts are returned as they are (not rounded), so noiseless
+  runs keep the exact fringe.
+- Random numbers.  The kernel draws nothing itself: it takes pre-drawn standard normals
+  (one per cell for the photons, one per cell for the readout), which the driver draws per
+  observation from keyed numpy streams (``fullsim.rng.stream``).  Every output element is a
+  deterministic function of its own (mean, normal) pair, so results are bit-identical whatever
+  the batch composition or order (CPU).  The Poisson variate is the exact inverse CDF of the
+  Poisson law at u = Φ(z): k = min{k : P(X <= k) >= Φ(z)}, computed by an asymptotic expansion
+  whose error is bounded (see :func:`poisson_from_normal`) and confirmed by exact incomplete-gamma
+  evaluations wherever the bound cannot decide the integer.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import torch
+from torch import Tensor
+
+__all__ = [
+    "bin_wavelengths_m",
+    "pzt_cells_m",
+    "cell_sinc",
+    "counts_per_cell",
+    "coadd_count",
+    "expected_counts",
+    "poisson_from_normal",
+    "noisy_counts",
+]
+
+# Relative tolerance of the co-add count: 30 / F₀ lands on an integer at whole magnitude steps
+# (m = 12 gives exactly 100) and a rounding error of one ulp must not add a ramp.
+_COADD_RTOL = 1e-9
+
+# Error bound of the four-term expansion of the continuous Poisson quantile (see
+# poisson_from_normal): |x_approx − x| <= 1.09 g(z) / μ^1.5, g(z) = 0.012 + 0.01 |z|³ +
+# 0.0075 |z|^5, the largest ratio on a grid μ in [0.02, 1e4] (220 log-spaced points) by
+# z in [−9, 9] (step 0.05) against a root-found exact quantile (the ratio falls as μ grows, as
+# the expansion is asymptotic in 1/√μ).  The error is a smooth function of (μ, z); the factor
+# 3 below is the safety margin, and |z| > 9 (probability 2e-19) always takes the exact path.
+_QUANTILE_SAFETY = 3.0
+_Z_EXPANSION_MAX = 9.0
+_MAX_EXACT_ITER = 100_000
+_SQRT_HALF = math.sqrt(0.5)
+
+
+def bin_wavelengths_m(band_min_m: float, band_max_m: float, n_bins: int) -> np.ndarray:
+    """Effective wavelengths of the spectral bins: the bin centres (SPEC 7).
+
+    Parameters
+    ----------
+    band_min_m, band_max_m : float
+        Edges of the band, metres (450e-9 and 950e-9 by default).
+    n_bins : int
+        Number of equal-width bins (4 by default).
+
+    Returns
+    -------
+    np.ndarray[n_bins]
+        Bin centres, metres (512.5, 637.5, 762.5, 887.5 nm by default).
+    """
+    width_m = (band_max_m - band_min_m) / n_bins
+    return band_min_m + width_m * (np.arange(n_bins, dtype=np.float64) + 0.5)
+
+
+def pzt_cells_m(ramp_m: float = 820e-9, n_cells: int = 8) -> tuple[np.ndarray, float]:
+    """Centres and width of the PZT cells of one ramp (SPEC 7).
+
+    The ramp runs from −ramp/2 to +ramp/2 about d_line; cell j covers
+    [−ramp/2 + j Δx, −ramp/2 + (j + 1) Δx] during sub-step j, Δx = ramp / n_cells.
+
+    Parameters
+    ----------
+    ramp_m : float
+        PZT ramp length per millisecond, metres (820e-9).
+    n_cells : int
+        Cells per ramp, one per sub-step (8).
+
+    Returns
+    -------
+    centres_m : np.ndarray[n_cells]
+        Cell centres x̄_j, metres (−358.75 ... +358.75 nm by default).
+    width_m : float
+        Cell width Δx, metres (102.5 nm by default).
+    """
+    width_m = ramp_m / n_cells
+    centres_m = -0.5 * ramp_m + width_m * (np.arange(n_cells, dtype=np.float64) + 0.5)
+    return centres_m, width_m
+
+
+def cell_sinc(wavelengths_m: np.ndarray | Tensor, cell_width_m: float) -> np.ndarray:
+    """Fringe-contrast loss of integrating over one cell, sinc(π Δx / λ), per bin.
+
+    Parameters
+    ----------
+    wavelengths_m : array[n_bins]
+        Bin wavelengths, metres.
+    cell_width_m : float
+        Cell width Δx, metres.
+
+    Returns
+    -------
+    np.ndarray[n_bins]
+        sin(u) / u with u = π Δx / λ (np.sinc is the normalised sinc, sin(πx)/(πx)).
+    """
+    lam = np.asarray(wavelengths_m, dtype=np.float64)
+    return np.sinc(cell_width_m / lam)
+
+
+def counts_per_cell(
+    mag: float | np.ndarray | Tensor, counts_mag7: float = 30.0
+) -> float | np.ndarray | Tensor:
+    """Mean counts per spectral bin per PZT cell per millisecond, F₀ (SPEC 7).
+
+    F₀ = counts_mag7 × 10^(−0.4 (m − 7)); 30 at 7th magnitude (960 counts per ms over 32 cells).
+
+    Parameters
+    ----------
+    mag : float, array or Tensor
+        R magnitude.
+    counts_mag7 : float
+        F₀ of a 7th-magnitude star, counts per bin per cell per ms.
+    """
+    return counts_mag7 * 10.0 ** (-0.4 * (mag - 7.0))
+
+
+def coadd_count(
+    F0: float | np.ndarray | Tensor, min_counts: float = 30.0
+) -> int | np.ndarray | Tensor:
+    """Ramps co-added per science readout, N_co = ceil(min_counts / F₀) (SPEC 8).
+
+    Parameters
+    ----------
+    F0 : float, array or Tensor
+        Counts per bin per cell per ms.
+    min_counts : float
+        Required expected counts per cell per readout (30).
+
+    Returns
+    -------
+    int, np.ndarray[int64] or Tensor[int64]
+        N_co >= 1 (100 for a 12th-magnitude star, 1 at 7th magnitude and brighter).
+
+    Notes
+    -----
+    A relative tolerance of 1e-9 keeps an exact ratio (30 / 0.3) from gaining a ramp by rounding.
+    """
+    if isinstance(F0, Tensor):
+        ratio = min_counts / F0
+        return torch.clamp(torch.ceil(ratio * (1.0 - _COADD_RTOL)), min=1).to(torch.int64)
+    ratio = min_counts / np.asarray(F0, dtype=np.float64)
+    n = np.maximum(np.ceil(ratio * (1.0 - _COADD_RTOL)), 1).astype(np.int64)
+    return int(n) if n.ndim == 0 else n
+
+
+def expected_counts(
+    delta_m: Tensor,
+    F0: Tensor,
+    visibility: Tensor | np.ndarray,
+    wavelengths_m: Tensor | np.ndarray,
+    cell_centres_m: Tensor | np.ndarray,
+    cell_width_m: float,
+) -> Tensor:
+    """Expected counts of every bin and cell of one ramp (SPEC 7).
+
+    Parameters
+    ----------
+    delta_m : Tensor[B, n_cells], float64
+        Residual delay δ_j = d_geometric − d_line at the midpoint of sub-step j, metres.
+    F0 : Tensor[B], float64
+        Counts per bin per cell for this ramp (per ms), the star's F₀.
+    visibility : Tensor or array, [n_bins] or [B, n_bins]
+        Fringe visibility V_i of each bin (1 for an unresolved star and an ideal instrument).
+    wavelengths_m : Tensor or array [n_bins]
+        Bin wavelengths λ_i, metres.
+    cell_centres_m : Tensor or array [n_cells]
+        Cell centres x̄_j, metres.
+    cell_width_m : float
+        Cell width Δx, metres.
+
+    Returns
+    -------
+    Tensor[B, n_bins, n_cells], float64
+        F_ij = F₀ [1 + V_i sinc(π Δx / λ_i) cos(2π (x̄_j + δ_j) / λ_i)], counts.
+    """
+    dev = delta_m.device
+    lam = torch.as_tensor(wavelengths_m, dtype=torch.float64, device=dev)
+    xbar = torch.as_tensor(cell_centres_m, dtype=torch.float64, device=dev)
+    vis = torch.as_tensor(visibility, dtype=torch.float64, device=dev)
+    k = (2.0 * math.pi) / lam
+    # torch.sinc is the normalised sinc, sin(πx)/(πx), so x = Δx/λ.
+    contrast = (vis * torch.sinc(cell_width_m / lam)).unsqueeze(-1)  # [(B,) n_bins, 1]
+    phase = k[:, None] * (xbar + delta_m).unsqueeze(1)  # [B, n_bins, n_cells]
+    return F0[:, None, None] * (1.0 + contrast * torch.cos(phase))
+
+
+def _poisson_exact(k: Tensor, mu: Tensor, z: Tensor) -> Tensor:
+    """Settle k = min{k >= 0 : P(X <= k) >= Φ(z)} exactly, stepping from a start k by ±1.
+
+    P(X <= k) = Q(k + 1, μ) and P(X > k) = P(k + 1, μ) (regularised incomplete gamma
+    functions); the comparison is made in the tail that keeps precision (the lower one for
+    z <= 0, the upper one against Φ(−z) for z > 0), and the neighbour k − 1 is reached by adding
+    or removing pmf(k).  The first step fixes each element's direction, so the search ends even
+    where rounding makes two neighbouring decisions disagree (within ~1e-16 of a CDF value).
+    """
+    upper = z > 0
+    # Φ through erfc: torch.special.ndtr underflows to 0 below z ≈ −8.
+    u = 0.5 * torch.special.erfc(z * -_SQRT_HALF)
+    t = 0.5 * torch.special.erfc(z * _SQRT_HALF)
+    direction = None
+    for _ in range(_MAX_EXACT_ITER):
+        kp1 = k + 1.0
+        pmf = torch.exp(torch.xlogy(k, mu) - mu - torch.lgamma(kp1))
+        q = torch.special.gammaincc(kp1, mu)
+        p = torch.special.gammainc(kp1, mu)
+        up = ~torch.where(upper, p <= t, q >= u)
+        down = torch.where(upper, p + pmf <= t, q - pmf >= u) & (k > 0)
+        if direction is None:
+            direction = up.to(torch.int8) - down.to(torch.int8)
+        up = up & (direction > 0)
+        down = down & (direction < 0)
+        if not bool((up | down).any()):
+            return k
+        k = k + up.to(k.dtype) - down.to(k.dtype)
+    raise RuntimeError("Poisson inversion did not converge")  # pragma: no cover
+
+
+def poisson_from_normal(mean: Tensor, z: Tensor) -> Tensor:
+    """Exact Poisson variates by inversion of the Poisson CDF at u = Φ(z).
+
+    Parameters
+    ----------
+    mean : Tensor[...], float64
+        Poisson means (counts, >= 0; negative values are treated as 0).
+    z : Tensor[...], float64
+        Standard normal deviates, same shape, drawn by the caller.
+
+    Returns
+    -------
+    Tensor[...], float64
+        k = min{k >= 0 : P(X <= k) >= Φ(z)}, integer-valued.  With z ~ N(0, 1), k ~ Poisson(mean)
+        exactly; each element depends only on its own (mean, z).
+
+    Notes
+    -----
+    P(X <= k) = Q(k + 1, μ), the regularised upper incomplete gamma function, so k = floor(x)
+    with x the continuous solution of Q(x, μ) = Φ(z).  Its asymptotic expansion in 1/√μ
+    (Temme's uniform expansion, equivalently the Cornish-Fisher inversion of the gamma
+    quantile) is::
+
+        x ≈ μ + √μ z + (z² + 2)/6 − (z³ + 2z)/(72 √μ) + (z⁴/270 + 7z²/810 − 8/405)/μ
+
+    with an error below g(z)/μ^1.5 (see ``_QUANTILE_SAFETY``).  Wherever x lies within three
+    times that bound of an integer (about 2 % of the cells of a 30-count fringe, every cell
+    below μ ≈ 0.2), the integer is settled by exact incomplete-gamma CDF comparisons.
+    """
+    mu = torch.clamp(mean, min=0.0)
+    inv_rs = torch.rsqrt(mu)
+    inv_mu = inv_rs * inv_rs
+    z2 = z * z
+    x = torch.addcmul(mu, z, mu * inv_rs)
+    x = torch.addcmul(x, z2 + 2.0, 1.0 / 6.0 - z * inv_rs / 72.0)
+    x = torch.addcmul(x, z2 * (z2 / 270.0 + 7.0 / 810.0) - 8.0 / 405.0, inv_mu)
+    za = torch.abs(z)
+    g = (0.012 * _QUANTILE_SAFETY) + za * z2 * (
+        (0.01 * _QUANTILE_SAFETY) + (0.0075 * _QUANTILE_SAFETY) * z2
+    )
+    # The second term covers the rounding of x itself for very large μ.
+    margin = torch.addcmul(mu * 1e-14, g, inv_mu * inv_rs)
+    k = torch.floor(x)
+    dist = 0.5 - torch.abs(x - k - 0.5)
+    # NaN (μ = 0 makes the expansion 0/0) fails the comparison, so such cells are unsure.  The
+    # bound also implies k >= 0 whenever dist > margin, since the exact x is positive.
+    unsure = ~(dist > margin) | (za > _Z_EXPANSION_MAX)
+    idx = unsure.nonzero(as_tuple=True)
+    if idx[0].numel():
+        # Start the search at floor(x) where the bound puts it within one step of the answer;
+        # elsewhere (small μ, far tails) from the first two terms, whose error stays within a
+        # few steps for every μ (the 1/√μ and 1/μ terms diverge as μ -> 0).
+        mu_u, z_u = mu[idx], z[idx]
+        coarse = mu_u + z_u * torch.sqrt(mu_u) + (z_u * z_u + 2.0) / 6.0
+        near = (margin[idx] < 0.5) & (za[idx] <= _Z_EXPANSION_MAX)
+        start = torch.floor(torch.clamp(torch.where(near, x[idx], coarse), min=0.0))
+        k = k.index_put(idx, _poisson_exact(start, mu_u, z_u))
+    return k
+
+
+def noisy_counts(
+    expected: Tensor,
+    photon_z: Tensor | None,
+    readout_z: Tensor | None,
+    readout_sigma_counts: float,
+    n_reads: float | Tensor = 1.0,
+    photon: bool = True,
+    readout: bool = True,
+) -> Tensor:
+    """Photon and readout noise of one readout (SPEC 8, WHPERT's detector part).
+
+    Parameters
+    ----------
+    expected : Tensor[B, ...], float64
+        Expected (co-added) counts of every cell of the readout.
+    photon_z, readout_z : Tensor, same shape as ``expected``, or None
+        Pre-drawn standard normal deviates for the photon and the readout noise (may be None
+        when the corresponding switch is off).
+    readout_sigma_counts : float
+        Readout noise per cell per detector read, counts (3).
+    n_reads : float or Tensor[B]
+        Detector reads summed into each cell of this readout: 1 for on-chip co-adding (the
+        default choice), N_co for digital co-adding of 1 ms reads.  Readout variance
+        n_reads σ_r² per cell.
+    photon, readout : bool
+        Switches of the two noise sources.
+
+    Returns
+    -------
+    Tensor[B, ...], float64
+        Poisson(expected) (integers) plus N(0, n_reads σ_r²); ``expected`` itself when both
+        switches are off.
+    """
+    counts = poisson_from_normal(expected, photon_z) if photon else expected
+    if readout and readout_sigma_counts > 0.0:
+        n = torch.as_tensor(n_reads, dtype=torch.float64, device=expected.device)
+        if n.ndim == 1:
+            n = n.reshape(n.shape + (1,) * (expected.ndim - 1))
+        counts = counts + readout_sigma_counts * torch.sqrt(n) * readout_z
+    return counts

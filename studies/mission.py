@@ -1,0 +1,344 @@
+"""Mission runs: a schedule through a simulator into the delay file (SPEC 11), in parallel.
+
+In: a schedule directory (``simsim schedule``), a resolved configuration, a seed, the fidelity
+(``full`` or ``fast``), an optional tile selection.  Out, in the output directory:
+``delays.parquet`` (one row per observation, provenance in the metadata), ``summary.json``,
+``config.toml``, and the runner's ``run/`` directory (manifest and part files) that makes the
+run resumable: rerunning the same command skips finished parts.
+
+The observations are cut into tasks of ``batch`` consecutive observations (in obs_id order);
+each task reads its rows from the schedule tables and runs one simulator batch.  With
+``diagnostics`` the batches run in this process and the readout, closure and fringe tables are
+written too (they are meant for a few observations).
+"""
+
+from __future__ import annotations
+
+import functools
+import hashlib
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from fullsim.config import Config, config_from_dict, dump_config
+from fullsim.provenance import (
+    code_version,
+    command_line,
+    provenance,
+    read_parquet,
+    write_json_atomic,
+    write_parquet,
+    write_text_atomic,
+)
+from fullsim.schedule import SCHEDULE_FILES
+from studies.runner import TaskSpec, collect, run_tasks
+
+__all__ = ["parse_tiles", "run_mission", "mission_task", "FIDELITIES"]
+
+FIDELITIES = ("full", "fast")
+
+
+def parse_tiles(spec: str | None) -> np.ndarray | None:
+    """Parse a tile selection such as ``"0-9,15,20-22"`` into sorted unique tile ids."""
+    if spec is None or spec.strip() == "":
+        return None
+    out: list[int] = []
+    for part in spec.split(","):
+        part = part.strip()
+        try:
+            if "-" in part:
+                a, b = (int(x) for x in part.split("-", 1))
+                if b < a:
+                    raise ValueError
+                out.extend(range(a, b + 1))
+            else:
+                out.append(int(part))
+        except ValueError:
+            raise ValueError(
+                f"--tiles {spec!r}: {part!r} is not a tile id or a range a-b with a <= b"
+            ) from None
+    return np.unique(np.asarray(out, dtype=np.int64))
+
+
+def _schedule_digest(schedule_dir: Path) -> str:
+    """SHA-256 over the four schedule tables (identifies the schedule a run used)."""
+    h = hashlib.sha256()
+    for name in SCHEDULE_FILES:
+        h.update(name.encode())
+        with open(schedule_dir / name, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
+
+
+@functools.lru_cache(maxsize=2)
+def _tables(schedule_dir: str, digest: str):
+    """Schedule tables of a worker process, read once (keyed by content digest)."""
+    d = Path(schedule_dir)
+    cat = read_parquet(d / "catalog_true.parquet")
+    return (
+        read_parquet(d / "schedule_true.parquet"),
+        read_parquet(d / "schedule_apriori.parquet"),
+        cat["mag"].to_numpy(np.float64),
+    )
+
+
+def _simulate(
+    cfg: Config, seed: int, fidelity: str, rows_t, rows_a, mags, device, diagnostics, tile_starts
+):
+    gm = mags[np.stack([rows_t["guide_a_id"].to_numpy(), rows_t["guide_b_id"].to_numpy()], 1)]
+    if fidelity == "full":
+        from fullsim.run import simulate_batch
+
+        return simulate_batch(
+            cfg,
+            seed,
+            rows_t,
+            rows_a,
+            gm,
+            device=device,
+            diagnostics=diagnostics,
+            all_tile_starts_s=tile_starts,
+        )
+    from fastsim.run import simulate_batch_fast
+
+    return simulate_batch_fast(
+        cfg, seed, rows_t, rows_a, gm, device=device, all_tile_starts_s=tile_starts
+    )
+
+
+def _tile_starts(obs_true: pd.DataFrame) -> np.ndarray:
+    """Start time of every tile (index = tile id), for the mission walk mode."""
+    t = obs_true.groupby("tile_id")["t_tile_s"].first()
+    out = np.full(int(t.index.max()) + 1, np.nan)
+    out[t.index.to_numpy()] = t.to_numpy()
+    # Tiles without targets: interpolate so the walk's gaps stay positive.
+    idx = np.arange(len(out))
+    bad = np.isnan(out)
+    if bad.any():
+        out[bad] = np.interp(idx[bad], idx[~bad], out[~bad])
+    return out
+
+
+def mission_task(task: TaskSpec) -> pd.DataFrame:
+    """Runner task: simulate one batch of observations and return its delay rows."""
+    import torch
+
+    p = task.params
+    cfg = config_from_dict(json.loads(p["config_json"]))
+    obs_t, obs_a, mags = _tables(p["schedule_dir"], p["schedule_digest"])
+    ids = np.asarray(p["obs_ids"], dtype=np.int64)
+    rows_t = obs_t.iloc[ids].reset_index(drop=True)
+    rows_a = obs_a.iloc[ids].reset_index(drop=True)
+    starts = _tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+    with torch.no_grad():
+        res = _simulate(
+            cfg, int(p["seed"]), p["fidelity"], rows_t, rows_a, mags, p["device"], False, starts
+        )
+    df = res.delays
+    df["sim_steps"] = np.int64(res.obs_ms // max(len(df), 1))
+    return df
+
+
+def run_mission(
+    cfg: Config,
+    seed: int,
+    fidelity: str,
+    schedule_dir: str | Path,
+    out_dir: str | Path,
+    tiles: np.ndarray | None = None,
+    device: str = "cpu",
+    batch: int = 64,
+    diagnostics: bool = False,
+    scheduler: str | None = None,
+    n_workers: int | None = None,
+    progress: bool = True,
+    overwrite: bool = False,
+) -> dict:
+    """Run the scheduled observations (all, or those of ``tiles``) through a simulator.
+
+    Parameters
+    ----------
+    cfg : Config
+        Resolved configuration.
+    seed : int
+        Run seed.
+    fidelity : {"full", "fast"}
+        The 1 kHz simulator or the surrogate.
+    schedule_dir, out_dir : path
+        Input schedule directory and output directory.
+    tiles : ndarray of int, optional
+        Tile ids to run (default: all).
+    device : str
+        Torch device of the kernels (``cpu`` or ``cuda``).
+    batch : int
+        Observations per batch (one runner task each).
+    diagnostics : bool
+        Also write ``readouts.parquet``, ``closure.parquet`` and ``fringes.parquet`` (in-process).
+    scheduler : str, optional
+        Dask scheduler address (default: embedded loopback cluster; ``"synchronous"``: in
+        process).
+    n_workers : int, optional
+        Workers of the embedded cluster.
+    progress : bool
+        Progress bar over tasks.
+    overwrite : bool
+        Discard an earlier run in ``out_dir`` made with another configuration or seed.
+
+    Returns
+    -------
+    dict
+        The summary written to ``summary.json``.
+    """
+    if fidelity not in FIDELITIES:
+        raise ValueError(f"--fidelity {fidelity!r}: allowed {', '.join(FIDELITIES)}")
+    if batch < 1 or batch > 100_000:
+        raise ValueError(f"--batch {batch}: must be between 1 and 100000")
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device!r}: CUDA is not available on this machine")
+    elif device != "cpu":
+        raise ValueError(f"--device {device!r}: allowed cpu or cuda")
+    sdir = Path(schedule_dir)
+    missing = [n for n in SCHEDULE_FILES if not (sdir / n).is_file()]
+    if missing:
+        raise ValueError(f"--schedule {str(sdir)!r}: missing {', '.join(missing)}")
+    t0 = time.perf_counter()
+    obs_t = read_parquet(sdir / "schedule_true.parquet")
+    sel = np.arange(len(obs_t))
+    if tiles is not None:
+        known = np.unique(obs_t["tile_id"].to_numpy())
+        unknown = np.setdiff1d(tiles, known)
+        if len(unknown):
+            raise ValueError(
+                f"--tiles: tile(s) {unknown[:10].tolist()} have no observations in this "
+                f"schedule (tile ids run 0..{known.max()})"
+            )
+        sel = np.flatnonzero(np.isin(obs_t["tile_id"].to_numpy(), tiles))
+    digest = _schedule_digest(sdir)
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    config_toml = dump_config(cfg)
+    config_json = json.dumps(cfg.model_dump(mode="json"), sort_keys=True)
+    fingerprint = {
+        "fidelity": fidelity,
+        "seed": int(seed),
+        "schedule_sha256": digest,
+        "code_version": code_version().replace(".dirty", ""),
+        "device": device,
+    }
+    tasks = [
+        TaskSpec(
+            task_id=k,
+            kind=f"{fidelity}sim",
+            params={
+                "obs_ids": sel[a : a + batch].tolist(),
+                "schedule_dir": str(sdir.resolve()),
+                "schedule_digest": digest,
+                "config_json": config_json,
+                "seed": int(seed),
+                "fidelity": fidelity,
+                "device": device,
+            },
+        )
+        for k, a in enumerate(range(0, len(sel), batch))
+    ]
+    extra_tables = {}
+    if diagnostics:
+        # Diagnostics are for a few observations: run in-process and keep every table.
+        obs_a = read_parquet(sdir / "schedule_apriori.parquet")
+        mags = read_parquet(sdir / "catalog_true.parquet")["mag"].to_numpy(np.float64)
+        starts = _tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+        parts: dict[str, list[pd.DataFrame]] = {
+            "delays": [],
+            "readouts": [],
+            "closure": [],
+            "fringes": [],
+        }
+        from tqdm import tqdm
+
+        for task in tqdm(tasks, desc=f"{fidelity}sim batches", disable=not progress):
+            ids = np.asarray(task.params["obs_ids"])
+            res = _simulate(
+                cfg,
+                seed,
+                fidelity,
+                obs_t.iloc[ids].reset_index(drop=True),
+                obs_a.iloc[ids].reset_index(drop=True),
+                mags,
+                device,
+                True,
+                starts,
+            )
+            res.delays["sim_steps"] = np.int64(res.obs_ms // len(ids))
+            parts["delays"].append(res.delays)
+            for name in ("readouts", "closure", "fringes"):
+                if getattr(res, name, None) is not None:
+                    parts[name].append(getattr(res, name))
+        delays = pd.concat(parts["delays"], ignore_index=True)
+        extra_tables = {
+            n: pd.concat(v, ignore_index=True) for n, v in parts.items() if n != "delays" and v
+        }
+        n_skipped, n_workers_used, threads = 0, 0, 1
+    else:
+        result = run_tasks(
+            out / "run",
+            tasks,
+            mission_task,
+            fingerprint=fingerprint,
+            config_text=config_toml,
+            scheduler=scheduler,
+            n_workers=n_workers,
+            progress=progress,
+            desc=f"{fidelity}sim batches",
+            overwrite=overwrite,
+        )
+        delays = collect(out / "run")
+        n_skipped, n_workers_used, threads = (
+            result.n_skipped,
+            result.n_workers,
+            result.threads_per_worker,
+        )
+    steps = int(delays.pop("sim_steps").sum())
+    delays = delays.sort_values("obs_id", kind="stable").reset_index(drop=True)
+    meta = provenance(
+        cfg, seed, f"{fidelity}sim", fidelity=fidelity, schedule_sha256=digest, device=device
+    )
+    write_parquet(delays, out / "delays.parquet", meta)
+    for name, df in extra_tables.items():
+        write_parquet(df, out / f"{name}.parquet", {**meta, "table": name})
+    write_text_atomic(out / "config.toml", config_toml)
+    wall = time.perf_counter() - t0
+    from fullsim.run import FLAG_LOCK_LOSS
+
+    summary = {
+        "fidelity": fidelity,
+        "n_observations": int(len(delays)),
+        "n_lock_loss": int(((delays["flags"] & FLAG_LOCK_LOSS) != 0).sum()),
+        "device": device,
+        "batch": int(batch),
+        "seed": int(seed),
+        "wall_s": wall,
+        "n_tasks": len(tasks),
+        "n_tasks_skipped": int(n_skipped),
+        "n_workers": int(n_workers_used),
+        "threads_per_worker": int(threads),
+        "schedule_sha256": digest,
+        "code_version": code_version(),
+        "command": command_line(),
+        "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+    }
+    if fidelity == "full":
+        summary["obs_ms_simulated"] = steps
+        summary["obs_ms_per_s"] = steps / wall
+    else:
+        summary["obs_steps_simulated"] = steps
+        summary["obs_steps_per_s"] = steps / wall
+        summary["step_ms"] = cfg.fastsim.step_ms
+    write_json_atomic(out / "summary.json", summary)
+    return summary
