@@ -96,7 +96,9 @@ def simulate_batch_fast(
     dreg = torch.zeros(B, integ, dtype=torch.float64, device=dev)
     true_reg = torch.zeros(B, integ, dtype=torch.float64, device=dev)
     clos_max = torch.zeros(B, dtype=torch.float64, device=dev)
-    per_block = max(1, WALK_KNOT_MS // tau)
+    # Walk knots every ~100 ms; normals drawn for ~1 s of steps at a time (fewer calls).
+    knot = max(1, WALK_KNOT_MS // tau)
+    per_block = knot * max(1, 1000 // (knot * tau))
     nz = su.noise
     for j0 in range(0, n_steps, per_block):
         k = min(per_block, n_steps - j0)
@@ -104,9 +106,12 @@ def simulate_batch_fast(
         z_line = nz.draw("line", (k, N_LINES))
         z_roll = nz.draw("roll", (k,))
         z_wl = nz.draw("white_light", (k, 3))
-        su.walk.advance((j0 + k) * tau * 1e-3, nz.draw("walk", (N_WALK,)))
+        z_walk = nz.draw("walk", (-(-k // knot), N_WALK))
         for i in range(k):
             j = j0 + i
+            if i % knot == 0:
+                t_knot = min(j + knot, n_steps) * tau * 1e-3
+                su.walk.advance(t_knot, z_walk[:, i // knot])
             g = gen_step(su.static, j, su.geometry)
             d_true = g.delay_m[:, 0, :3]
             # PERT: the delay line sits on the true delay; measured = metrology + white light.

@@ -169,6 +169,9 @@ class FringeSection(_Section):
     """SPEC 9: fringe estimation options."""
 
     bias_correction: bool = True
+    # Phase-consistency chi-square (3 degrees of freedom) above which a readout is lock-lost;
+    # the in-lock tail measured over 1.2e7 readouts ends near 45 (fullsim/fring.py).
+    lock_chi2_threshold: Annotated[float, Field(gt=0)] = 60.0
     # Test switch (SPEC 4 tests): replace FRING's estimate by the true mean residual delay.
     perfect_fringe: bool = False
 

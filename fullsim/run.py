@@ -51,7 +51,7 @@ from fullsim.spacecraft import (
     vibration_frequencies_hz,
     vibration_phases_rad,
 )
-from fullsim.structure import StructureSolver, baselines, expected_delay, solve_attitude
+from fullsim.structure import AttitudeSolver, StructureSolver, baselines, expected_delay
 from fullsim.white import (
     bin_wavelengths_m,
     coadd_count,
@@ -371,7 +371,8 @@ class Processing:
         self.solver = StructureSolver(setup.geometry, device=setup.device)
         self.state = self.solver.init(setup.B)
         self.angles = torch.zeros(setup.B, 3, dtype=torch.float64, device=setup.device)
-        self.sigma_roll = sigma_roll_rad
+        self.attitude = AttitudeSolver([_SIGMA_GUIDE_M] * 2, sigma_roll_rad, device=setup.device)
+        self.gain = None
         self.first = True
 
     def step(
@@ -400,17 +401,16 @@ class Processing:
         self.state, pos, closure = self.solver.step(self.state, gauge_meas_m, n_iter=n_iter)
         base = baselines(pos, self.setup.geometry)  # [B, 3, 3]
         s_cat = self.setup.s_cat_body
-        att = solve_attitude(
-            s_cat[:, 1:],
-            base[:, 1:],
-            guide_meas_m,
-            roll_meas_rad,
-            _SIGMA_GUIDE_M,
-            self.sigma_roll,
-            angles0_rad=self.angles,
-            n_iter=n_iter,
-        )
+        # Attitude: Gauss-Newton in the first step, then one iteration per step with the gain
+        # frozen there (the Jacobian moves by ~1e-5 relative over the arcsecond rocking, so the
+        # iteration contracts by ~1e-5 and tracks the solution to ~1e-14 rad).
+        att = self.attitude.solve(
+            s_cat[:, 1:], base[:, 1:], guide_meas_m, roll_meas_rad,
+            angles0_rad=self.angles, n_iter=n_iter, gain=self.gain,
+        )  # fmt: skip
         self.angles = att.angles_rad
+        if self.first:
+            self.gain = self.attitude.gain(s_cat[:, 1:], base[:, 1:], self.angles)
         self.first = False
         return expected_delay(att.rotation, base[:, 0], s_cat[:, 0]), closure
 
@@ -534,6 +534,14 @@ def simulate_batch(
     acq = T(su.noise.acquisition()) * ins.acquisition_sigma_m
     nb = ins.n_bins
 
+    # FRING's noise model is the detector's: with a noise source switched off its bias
+    # corrections and weights drop that source (else they would correct a bias not there).
+    fit_opts = dict(
+        readout_sigma_counts=ins.readout_sigma_counts if e.readout else 0.0,
+        photon_noise=e.photon,
+        bias_correction=fr.bias_correction,
+        lock_chi2_threshold=fr.lock_chi2_threshold,
+    )
     proc = Processing(su, su.sig_roll)
     pred = (predictor_factory or Predictor)(B, 3, ins.predictor_window_ms, dev)
     lines = DelayLines()
@@ -607,9 +615,7 @@ def simulate_batch(
                     photon=e.photon,
                     readout=e.readout,
                 )
-                fg = estimate_fringes(
-                    cnt_g, mats, ins.readout_sigma_counts, bias_correction=fr.bias_correction
-                )
+                fg = estimate_fringes(cnt_g, mats, **fit_opts)
                 dd_guide = fg.delay_m.view(B, 2)
                 guide_lost += fg.lock_lost.view(B, 2).any(-1).to(torch.int64)
             # DP: structure, baselines, attitude, expected delay; feed-forward.
@@ -656,9 +662,7 @@ def simulate_batch(
                 dd_sci = acc_delta[idx] / nco
                 lost = torch.zeros_like(idx, dtype=torch.bool)
             else:
-                fs = estimate_fringes(
-                    cnt, mats, ins.readout_sigma_counts, bias_correction=fr.bias_correction
-                )
+                fs = estimate_fringes(cnt, mats, **fit_opts)
                 dd_sci, lost = fs.delay_m, fs.lock_lost
             dreg[idx, ro] = regularised_delay(acc_diff[idx] / nco, dd_sci, su.breg_dot_scat[idx])
             good[idx, ro] = ~lost

@@ -127,12 +127,12 @@ def test_science_catalog_error_enters_through_true_baseline(nominal_small):
 def test_noise_free_fringes_exact_without_motion(nominal_small):
     """Noise-free fringes of a still spacecraft: the fringe fit is exact (δ constant in a ramp).
 
-    The low-light bias corrections are off: they assume photon noise, and on noiseless
-    counts they would subtract a bias that is not there (~0.1 nm).
+    With photon and readout noise off, FRING's noise model has none either, so its bias
+    corrections vanish (they would otherwise subtract a bias that is not there, ~0.1 nm).
     """
     cfg, sched = nominal_small
     errs = dict(NO_ERRORS, vibration=False, rocking=False)
-    cfg = short(cfg, 0.6, errors=errs, fringe={"bias_correction": False})
+    cfg = short(cfg, 0.6, errors=errs)
     d = run(cfg, sched, slice(0, 6)).delays
     assert np.max(np.abs(d["delay_m"] - d["true_catalog_delay_m"])) < 1e-12
 
@@ -144,7 +144,7 @@ def test_noise_free_fringes_smearing_error(nominal_small, capsys):
     (rocking), so the fringe drifts across the ramp and the constant-δ fit is biased.
     """
     cfg, sched = nominal_small
-    cfg = short(cfg, 0.6, errors=dict(NO_ERRORS), fringe={"bias_correction": False})
+    cfg = short(cfg, 0.6, errors=dict(NO_ERRORS))
     res = run(cfg, sched, slice(0, 6), diagnostics=True)
     d = res.delays
     err = d["delay_m"] - d["true_catalog_delay_m"]
