@@ -19,7 +19,13 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from fullsim.spacecraft import SIM_CLASSIC, Geometry, gauge_lengths, rocking_angles
+from fullsim.spacecraft import (
+    SIM_CLASSIC,
+    Geometry,
+    gauge_lengths,
+    incidence_matrix,
+    rocking_angles,
+)
 
 __all__ = [
     "GenStatic",
@@ -28,6 +34,7 @@ __all__ = [
     "vibration_mean_factor",
     "vibration_interval_factor",
     "rotate_rows_small",
+    "gauge_linearisation",
 ]
 
 
@@ -64,6 +71,11 @@ class GenStatic(NamedTuple):
     vib_mean_factor : Tensor[N, 3]
         Factor giving the step mean of the vibration seen by the gauges from its value at the
         step centre.
+    gauge0_m : Tensor[M]
+        Gauge lengths of the still (as-built) structure, metres.
+    gauge_jac_t : Tensor[3N, M]
+        ∂(gauge length)/∂(fiducial coordinate) at the still structure (unit vectors along the
+        gauges), transposed for a row-vector matmul.
     """
 
     t0_tile_s: Tensor
@@ -78,6 +90,8 @@ class GenStatic(NamedTuple):
     step_s: float
     vib_sub_factor: Tensor
     vib_mean_factor: Tensor
+    gauge0_m: Tensor
+    gauge_jac_t: Tensor
 
 
 class GenOut(NamedTuple):
@@ -111,6 +125,17 @@ def vibration_interval_factor(freq_hz: Tensor, length_s: float) -> Tensor:
     sin(ω L/2) / (ω L/2) (the surrogate's step average)."""
     x = math.pi * freq_hz * length_s
     return torch.sin(x) / x
+
+
+def gauge_linearisation(positions_m: Tensor, geometry: Geometry) -> tuple[Tensor, Tensor]:
+    """Lengths ``[M]`` and transposed Jacobian ``[3N, M]`` of the gauges at ``positions_m``."""
+    lengths = gauge_lengths(positions_m, geometry)
+    inc = torch.as_tensor(incidence_matrix(geometry), dtype=positions_m.dtype,
+                          device=positions_m.device)  # fmt: skip
+    diff = inc @ positions_m  # [M, 3], second minus first fiducial
+    unit = diff / lengths[:, None]
+    jac = inc[:, :, None] * unit[:, None, :]  # [M, N, 3]
+    return lengths, jac.reshape(len(lengths), -1).T.contiguous()
 
 
 def rotate_rows_small(v: Tensor, theta: Tensor) -> Tensor:
@@ -147,9 +172,10 @@ def gen_step(static: GenStatic, step: int, geometry: Geometry = SIM_CLASSIC) -> 
     row-vector form ``s @ R_rock``.  Positions are the as-built table plus the corner-cube
     vibration; baselines B = x_end − x_start of the true positions at every sub-step.  The
     gauges see the step mean of the positions: the mean of a sinusoid is its value at the
-    centre times :attr:`GenStatic.vib_mean_factor`; using the lengths of the mean positions
-    instead of the mean of the lengths is exact to second order in the nm vibration
-    (~10⁻¹⁸ m).
+    centre times :attr:`GenStatic.vib_mean_factor`.  Their lengths are the still lengths plus
+    the projection of the mean displacement on the gauge directions: the neglected terms are
+    second order in the nm vibration, |δ⊥|²/2L ~ 10⁻¹⁸ m (as is the difference between the
+    mean of the lengths and the length of the mean positions).
     """
     dev = static.t0_tile_s.device
     n_sub = static.n_sub
@@ -168,14 +194,14 @@ def gen_step(static: GenStatic, step: int, geometry: Geometry = SIM_CLASSIC) -> 
         arg = t[:, :, None, None] * w[ends] + static.vib_phase_rad[:, None, ends]  # [B, S, 6, 3]
         vib = (static.vib_amplitude_m * static.vib_sub_factor[ends]) * torch.sin(arg)
         base = base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
-        pos_mean = pos0 + (static.vib_amplitude_m * static.vib_mean_factor) * torch.sin(
+        disp = (static.vib_amplitude_m * static.vib_mean_factor) * torch.sin(
             t_c[:, None, None] * w + static.vib_phase_rad
         )
+        gauges = static.gauge0_m + disp.reshape(disp.shape[0], -1) @ static.gauge_jac_t
     else:
         base = base0.expand(t.shape[0], n_sub, -1, -1)
-        pos_mean = pos0.expand(t.shape[0], -1, -1)
+        gauges = static.gauge0_m.expand(t.shape[0], -1)
     # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
     base4 = torch.cat([base, base[:, :, :1]], dim=2)
     delay = (base4 * s_true).sum(-1)  # [B, S, 4]
-    gauges = gauge_lengths(pos_mean, geometry)
     return GenOut(delay, gauges, ang[..., 0].mean(dim=1))

@@ -29,6 +29,7 @@ from fullsim.dp import DelayLines, Predictor, average_readouts, regularised_dela
 from fullsim.fring import estimate_fringes, fit_matrices
 from fullsim.gen import (
     GenStatic,
+    gauge_linearisation,
     gen_step,
     vibration_interval_factor,
     vibration_mean_factor,
@@ -251,6 +252,7 @@ def prepare_batch(
         # One sub-step stands for the whole step: every quantity is a step average.
         sub_factor = vibration_interval_factor(freq, step_s / n_sub)
         mean_factor = vibration_interval_factor(freq, step_s)
+    gauge0, gauge_jac_t = gauge_linearisation(T(pos), geometry)
     static = GenStatic(
         t0_tile_s=T(t0_tile),
         s_body=T(s_true_body),
@@ -264,6 +266,8 @@ def prepare_batch(
         step_s=step_s,
         vib_sub_factor=sub_factor,
         vib_mean_factor=mean_factor,
+        gauge0_m=gauge0,
+        gauge_jac_t=gauge_jac_t,
     )
 
     zero = T(delay_line_zero_points_m(seed, e.delay_line_zero_sigma_m))

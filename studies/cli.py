@@ -160,6 +160,47 @@ def run(
     )
 
 
+@app.command()
+def gridfit(
+    schedule: Annotated[Path, typer.Option("--schedule", help="Schedule directory.")],
+    out: OutOpt = Path("out/gridfit"),
+    delays: Annotated[
+        Path | None, typer.Option("--delays", help="Delay file (SPEC 11) to solve.")
+    ] = None,
+    synthetic_sigma_nm: Annotated[
+        float | None,
+        typer.Option("--synthetic-sigma-nm", help="Solve synthetic delays of this noise instead."),
+    ] = None,
+    config: ConfigOpt = None,
+    seed: SeedOpt = None,
+    baseline_length: Annotated[
+        str | None,
+        typer.Option("--baseline-length", help="fixed (default), global, per_tile (diagnostic)."),
+    ] = None,
+):
+    """Global grid solution of a delay file, scored against the truth (SPEC 13)."""
+    from gridfit.app import run_gridfit
+
+    if (delays is None) == (synthetic_sigma_nm is None):
+        fail("give exactly one of --delays FILE or --synthetic-sigma-nm SIGMA")
+    try:
+        s = run_gridfit(
+            out, schedule, delays_path=delays, synthetic_sigma_nm=synthetic_sigma_nm,
+            config=config, seed=seed, baseline_length=baseline_length,
+        )  # fmt: skip
+    except (ValueError, FileNotFoundError) as exc:
+        fail(str(exc))
+    typer.echo(
+        f"gridfit: {s['n_stars']} stars, {s['n_tiles']} tiles, {s['n_observations']} "
+        f"observations, {s['iterations']} iterations, chi2/dof {s['chi2_reduced']:.3f}\n"
+        f"  catalog error: position {s['err_pos_uas']:.3f} µas (lon {s['err_lon_uas']:.3f}, "
+        f"lat {s['err_lat_uas']:.3f}), proper motion {s['err_pm_lon_uas_per_yr']:.3f} / "
+        f"{s['err_pm_lat_uas_per_yr']:.3f} µas/yr, parallax {s['err_plx_uas']:.3f} µas; "
+        f"actual/formal {s['actual_over_formal_pos']:.2f}\n"
+        f"  {s['wall_s']:.1f} s, peak {s['peak_rss_mb']:.0f} MB; written to {out}/"
+    )
+
+
 def runner_map(run_dir: Path, fingerprint: dict, scheduler, workers, desc: str):
     """A ``map_tasks(tasks, func)`` over the parallel, resumable runner (for calibrate)."""
     from studies.runner import TaskSpec, collect, run_tasks

@@ -1,0 +1,339 @@
+"""Grid solution (SPEC 13), the ``simsim gridfit`` driver: delays in, scored catalog out.
+
+In: a schedule directory written by ``simsim schedule`` (catalogs, schedules, ``config.toml``)
+and either a delay-measurement file (SPEC 11) or a noise level for synthetic delays.  Out, in
+the output directory: ``catalog_estimated.parquet`` (parameters, formal errors, errors against
+truth), ``catalog_estimated.ecsv`` (the same with units, plus ICRS RA/Dec), ``tiles_estimated
+.parquet``, ``summary.json``, ``errors.png``, ``config.toml`` (resolved) and, for synthetic
+runs, ``delays_synthetic.parquet`` and ``tiles_true.parquet``.
+
+Every input is read and checked, and the whole solution computed, before anything is written;
+each file is written under a temporary name and renamed into place at the end.
+"""
+
+from __future__ import annotations
+
+import os
+import resource
+import time
+from pathlib import Path
+
+import numpy as np
+import pandas as pd
+
+from fullsim.config import Config, dump_config, load_config
+from fullsim.sky import UAS_RAD, catalog_params
+from gridfit.io import ecliptic_to_icrs
+from gridfit.score import score
+from gridfit.solver import BASELINE_OPTIONS, GridSolution, solve
+from gridfit.synthetic import synthetic_delays
+
+__all__ = ["run_gridfit", "SUMMARY_KEYS"]
+
+# The keys the issue asks summary.json to hold at least.
+SUMMARY_KEYS = (
+    "n_observations",
+    "n_stars",
+    "n_tiles",
+    "iterations",
+    "chi2_reduced",
+    "err_lon_uas",
+    "err_lat_uas",
+    "err_pos_uas",
+    "err_pm_lon_uas_per_yr",
+    "err_pm_lat_uas_per_yr",
+    "err_plx_uas",
+    "actual_over_formal_pos",
+    "rotation_removed_uas",
+    "spin_removed_uas_per_yr",
+    "wall_s",
+    "peak_rss_mb",
+)
+
+
+def _resolve_config(config, schedule_dir: Path, meta: dict) -> Config:
+    if isinstance(config, Config):
+        return config
+    if config is not None:
+        return load_config(config)
+    if (schedule_dir / "config.toml").is_file():
+        return load_config(schedule_dir / "config.toml")
+    if "config_toml" in meta:
+        import tomllib
+
+        from fullsim.config import config_from_dict
+
+        return config_from_dict(tomllib.loads(meta["config_toml"]))
+    return Config()
+
+
+def _read_delays(path: Path) -> pd.DataFrame:
+    from fullsim.provenance import read_parquet
+
+    if not path.is_file():
+        raise ValueError(f"delay file {str(path)!r} does not exist")
+    try:
+        return read_parquet(path)
+    except Exception as exc:  # pyarrow raises several types for a file that is not Parquet
+        raise ValueError(
+            f"delay file {str(path)!r} is not a readable Parquet table: {exc}"
+        ) from None
+
+
+def _catalog_table(sol: GridSolution, cat_true: pd.DataFrame, cat_ap: pd.DataFrame):
+    """Estimated catalog with formal errors and errors against the truth."""
+    truth = catalog_params(cat_true.set_index("star_id").loc[sol.star_id].reset_index())
+    sc = score(sol.params, truth, sol.formal_errors)
+    df = sol.catalog_frame(cat_ap)
+    err = sc.pop("errors") / UAS_RAD
+    for k, col in enumerate(
+        [
+            "err_lon_uas",
+            "err_lat_uas",
+            "err_pm_lon_uas_per_yr",
+            "err_pm_lat_uas_per_yr",
+            "err_plx_uas",
+        ]
+    ):
+        df[col] = err[:, k]
+    return df, sc
+
+
+def _ecsv_table(df: pd.DataFrame, meta: dict):
+    import astropy.units as u
+    from astropy.table import Table
+
+    icrs = ecliptic_to_icrs(
+        df["lon_rad"].to_numpy(),
+        df["lat_rad"].to_numpy(),
+        df["pm_lon_mas_per_yr"].to_numpy(),
+        df["pm_lat_mas_per_yr"].to_numpy(),
+    )
+    t = Table(meta=meta)
+    t["star_id"] = df["star_id"].to_numpy()
+    if "mag" in df.columns:
+        t["mag"] = df["mag"].to_numpy() * u.mag
+    t["lon"] = np.degrees(df["lon_rad"].to_numpy()) * u.deg
+    t["lat"] = np.degrees(df["lat_rad"].to_numpy()) * u.deg
+    t["pm_lon_coslat"] = df["pm_lon_mas_per_yr"].to_numpy() * u.mas / u.yr
+    t["pm_lat"] = df["pm_lat_mas_per_yr"].to_numpy() * u.mas / u.yr
+    t["parallax"] = df["plx_mas"].to_numpy() * u.mas
+    t["ra"] = icrs["ra_deg"] * u.deg
+    t["dec"] = icrs["dec_deg"] * u.deg
+    t["pmra"] = icrs["pmra_mas_per_yr"] * u.mas / u.yr
+    t["pmdec"] = icrs["pmdec_mas_per_yr"] * u.mas / u.yr
+    for src, dst, unit in [
+        ("sigma_lon_uas", "sigma_lon_coslat", u.uas),
+        ("sigma_lat_uas", "sigma_lat", u.uas),
+        ("sigma_pm_lon_uas_per_yr", "sigma_pm_lon_coslat", u.uas / u.yr),
+        ("sigma_pm_lat_uas_per_yr", "sigma_pm_lat", u.uas / u.yr),
+        ("sigma_plx_uas", "sigma_parallax", u.uas),
+        ("err_lon_uas", "err_lon_coslat", u.uas),
+        ("err_lat_uas", "err_lat", u.uas),
+        ("err_pm_lon_uas_per_yr", "err_pm_lon_coslat", u.uas / u.yr),
+        ("err_pm_lat_uas_per_yr", "err_pm_lat", u.uas / u.yr),
+        ("err_plx_uas", "err_parallax", u.uas),
+    ]:
+        t[dst] = df[src].to_numpy() * unit
+    t["n_obs"] = df["n_obs"].to_numpy()
+    return t
+
+
+def _tmp_name(path: Path) -> Path:
+    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
+
+
+def run_gridfit(
+    out_dir,
+    schedule_dir,
+    delays_path=None,
+    synthetic_sigma_nm: float | None = None,
+    config=None,
+    seed: int | None = None,
+    baseline_length: str | None = None,
+    progress: bool = True,
+) -> dict:
+    """Run the grid fit on a schedule directory and write its outputs.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Output directory (created).
+    schedule_dir : str or Path
+        Directory written by ``simsim schedule``.
+    delays_path : str or Path, optional
+        Delay-measurement file (Parquet, SPEC 11).  Exactly one of this and
+        ``synthetic_sigma_nm``.
+    synthetic_sigma_nm : float, optional
+        Fit synthetic delays (:func:`gridfit.synthetic.synthetic_delays`) with this noise per
+        observation, nanometres.
+    config : Config or path, optional
+        Configuration; default the schedule's ``config.toml``.  ``gridfit.tolerance_uas``,
+        ``max_iterations`` and ``baseline_length`` are read from it.
+    seed : int, optional
+        Seed of the synthetic delays (default ``run.seed``).
+    baseline_length : {"fixed", "global", "per_tile"}, optional
+        Overrides ``gridfit.baseline_length``.
+    progress : bool
+        tqdm progress bars.
+
+    Returns
+    -------
+    dict
+        The summary (as written to ``summary.json``), with ``outputs``: {name: path}.
+
+    Raises
+    ------
+    ValueError
+        Bad inputs (missing files, NaNs, unknown ids, non-positive formal errors, a network
+        that is not connected, ...), before anything is written.
+    """
+    from fullsim.provenance import (
+        code_version,
+        command_line,
+        provenance,
+        write_json_atomic,
+        write_parquet,
+        write_text_atomic,
+    )
+    from fullsim.schedule import read_schedule
+    from gridfit.plots import plot_errors
+
+    t0 = time.perf_counter()
+    out = Path(out_dir)
+    sdir = Path(schedule_dir)
+    if (delays_path is None) == (synthetic_sigma_nm is None):
+        raise ValueError("give exactly one of a delay file (--delays) and --synthetic-sigma-nm")
+    if synthetic_sigma_nm is not None and not synthetic_sigma_nm > 0:
+        raise ValueError(f"--synthetic-sigma-nm = {synthetic_sigma_nm}: must be > 0")
+    if not sdir.is_dir():
+        raise ValueError(f"schedule directory {str(sdir)!r} does not exist")
+    try:
+        sched = read_schedule(sdir)
+    except FileNotFoundError as exc:
+        raise ValueError(str(exc)) from None
+    meta = sched["meta"]
+    cfg = _resolve_config(config, sdir, meta)
+    if baseline_length is not None:
+        if baseline_length not in BASELINE_OPTIONS:
+            raise ValueError(
+                f"baseline_length = {baseline_length!r}: allowed {', '.join(BASELINE_OPTIONS)}"
+            )
+        cfg = cfg.with_overrides(gridfit={"baseline_length": baseline_length})
+    seed = cfg.run.seed if seed is None else int(seed)
+    t_ref_s = float(meta.get("t_ref_s", 0.5 * cfg.schedule.mission_years * 365.25 * 86400.0))
+
+    tiles_true = None
+    if delays_path is not None:
+        delays = _read_delays(Path(delays_path))
+        source = {"delays": str(delays_path)}
+    else:
+        delays, tiles_true = synthetic_delays(
+            sched["obs_true"], sched["catalog_true"], t_ref_s, synthetic_sigma_nm * 1e-9, seed
+        )
+        source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
+
+    g = cfg.gridfit
+    sol = solve(
+        delays,
+        sched["catalog_apriori"],
+        t_ref_s,
+        sched["obs_apriori"],
+        baseline_length=g.baseline_length,
+        tolerance_uas=g.tolerance_uas,
+        max_iterations=g.max_iterations,
+        progress=progress,
+    )
+    cat_df, sc = _catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    tiles_df = sol.tiles_frame()
+
+    summary = {
+        "n_observations": sol.n_observations,
+        "n_stars": sol.n_stars,
+        "n_tiles": sol.n_tiles,
+        "iterations": sol.iterations,
+        "status": sol.status,
+        "success": sol.success,
+        "message": sol.message,
+        "chi2": sol.chi2,
+        "dof": sol.dof,
+        "chi2_reduced": sol.chi2_reduced,
+        "max_last_update_uas": sol.max_last_update_uas,
+        "update_history_uas": sol.update_history_uas,
+        "tolerance_uas": g.tolerance_uas,
+        "baseline_length": sol.baseline_length,
+        "global_length_m": sol.global_length_m,
+        "global_length_sigma_m": sol.global_length_sigma_m,
+        "gauge": sol.gauge,
+        "condition": sol.condition,
+        "timings": sol.timings,
+        "n_obs_flagged": sol.n_obs_flagged,
+        "n_tiles_excluded": int(len(sol.excluded_tiles)),
+        "t_ref_s": t_ref_s,
+        **{k: v for k, v in sc.items()},
+        **source,
+    }
+    meta_out = provenance(cfg, seed, "gridfit", t_ref_s=t_ref_s, gauge=sol.gauge, **source)
+    names = [
+        "catalog_estimated.parquet",
+        "tiles_estimated.parquet",
+        "catalog_estimated.ecsv",
+        "errors.png",
+        "config.toml",
+        "summary.json",
+    ]
+    if tiles_true is not None:
+        names += ["delays_synthetic.parquet", "tiles_true.parquet"]
+    final = {n: out / n for n in names}
+    tmp = {n: _tmp_name(p) for n, p in final.items()}
+    out.mkdir(parents=True, exist_ok=True)
+    try:
+        write_parquet(
+            cat_df, tmp["catalog_estimated.parquet"], {**meta_out, "table": "catalog_estimated"}
+        )
+        write_parquet(
+            tiles_df, tmp["tiles_estimated.parquet"], {**meta_out, "table": "tiles_estimated"}
+        )
+        if tiles_true is not None:
+            write_parquet(delays, tmp["delays_synthetic.parquet"], {**meta_out, "table": "delays"})
+            write_parquet(
+                tiles_true, tmp["tiles_true.parquet"], {**meta_out, "table": "tiles_true"}
+            )
+        ecsv_meta = {
+            "description": "SIMsim grid solution (SPEC 13): estimated catalog at t_ref",
+            "frame": "ecliptic: BarycentricMeanEcliptic(equinox=J2000); ra/dec: ICRS",
+            "t_ref_s": t_ref_s,
+            "epoch": "t_ref, seconds from mission start (mission midpoint)",
+            "gauge": sol.gauge,
+            "code_version": code_version(),
+            "seed": seed,
+        }
+        _ecsv_table(cat_df, ecsv_meta).write(
+            tmp["catalog_estimated.ecsv"], format="ascii.ecsv", overwrite=True
+        )
+        plot_errors(
+            tmp["errors.png"],
+            cat_df,
+            title=(
+                f"{cfg.run.name}: {sol.n_stars} stars, {sol.n_observations} observations — "
+                f"position error {sc['err_pos_uas']:.3g} µas, actual/formal "
+                f"{sc['actual_over_formal_pos']:.3f}"
+            ),
+        )
+        write_text_atomic(tmp["config.toml"], dump_config(cfg))
+        summary.update(
+            wall_s=time.perf_counter() - t0,
+            peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0,
+            code_version=code_version(),
+            command=command_line(),
+            created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+            outputs={n: str(p) for n, p in final.items()},
+        )
+        write_json_atomic(tmp["summary.json"], summary)
+        for n in names:
+            os.replace(tmp[n], final[n])
+    finally:
+        for p in tmp.values():
+            if p.exists():
+                p.unlink()
+    return summary

@@ -1,0 +1,195 @@
+"""Grid solution (SPEC 11, 13) edges: validating the inputs, exporting the catalog.
+
+In: the delay-measurement table (``delays.parquet``, docs/schemas.md), the a-priori catalog and
+optionally the a-priori schedule.  Out: ``ValueError`` naming the first problem found (before
+anything is computed or written), the selection of usable observations, and the estimated
+catalog as an astropy Table with units and ICRS coordinates (ECSV export).
+
+Choices:
+
+- Observations flagged for lock loss (bit 0) or structure closure (bit 1) are left out of the
+  fit and counted; bit 2 (synthetic) is informational.
+- The ecliptic of the catalog is taken as astropy's ``BarycentricMeanEcliptic`` of J2000: the
+  catalog is barycentric (parallax is a parameter) and the mean ecliptic and equinox of J2000
+  is the conventional astrometric ecliptic.  RA/Dec are ICRS; proper motions are rotated with
+  the positions (both frames are barycentric and non-rotating, so that is exact).
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pandas as pd
+
+__all__ = [
+    "DELAY_COLUMNS",
+    "EXCLUDE_FLAGS",
+    "validate_delays",
+    "usable_observations",
+    "ecliptic_to_icrs",
+]
+
+# Columns the grid fit reads; it never reads ``true_*`` columns.
+DELAY_COLUMNS = (
+    "obs_id",
+    "tile_id",
+    "star_id",
+    "t_mid_s",
+    "delay_m",
+    "sigma_m",
+    "breg_x_m",
+    "breg_y_m",
+    "breg_z_m",
+)
+# Lock loss (bit 0) and structure closure (bit 1).
+EXCLUDE_FLAGS = 0b011
+_CATALOG_COLUMNS = (
+    "star_id",
+    "lon_rad",
+    "lat_rad",
+    "pm_lon_mas_per_yr",
+    "pm_lat_mas_per_yr",
+    "plx_mas",
+)
+
+
+def _ids(values: np.ndarray, limit: int = 5) -> str:
+    shown = ", ".join(str(int(v)) for v in values[:limit])
+    return shown + (", ..." if len(values) > limit else "")
+
+
+def validate_delays(
+    delays: pd.DataFrame, catalog: pd.DataFrame, schedule: pd.DataFrame | None = None
+) -> None:
+    """Check a delay table against the catalog (and schedule); raise on the first problem.
+
+    Parameters
+    ----------
+    delays : DataFrame
+        Delay-measurement table (docs/schemas.md).
+    catalog : DataFrame
+        A-priori catalog holding every observed star.
+    schedule : DataFrame, optional
+        Schedule table; when given every tile id must be in it.
+
+    Raises
+    ------
+    ValueError
+        Missing columns, an empty table, NaN or infinite values, non-positive formal errors,
+        duplicate observation ids, star ids absent from the catalog (or with NaN parameters),
+        tile ids absent from the schedule, or a scheduled baseline that is zero or varies
+        inside a tile.  The message names the column and the offending ids.
+    """
+    missing = [c for c in DELAY_COLUMNS if c not in delays.columns]
+    if missing:
+        raise ValueError(f"delay table lacks column(s) {', '.join(missing)}")
+    if len(delays) == 0:
+        raise ValueError("delay table has no observations")
+    obs_id = delays["obs_id"].to_numpy()
+    for col in DELAY_COLUMNS:
+        v = delays[col].to_numpy()
+        if not np.issubdtype(v.dtype, np.number):
+            raise ValueError(f"delay table column {col!r} is not numeric (dtype {v.dtype})")
+        bad = ~np.isfinite(v.astype(np.float64))
+        if bad.any():
+            raise ValueError(
+                f"delay table column {col!r} has {int(bad.sum())} NaN or infinite value(s) "
+                f"(obs_id {_ids(obs_id[bad])})"
+            )
+    sigma = delays["sigma_m"].to_numpy(np.float64)
+    bad = sigma <= 0
+    if bad.any():
+        raise ValueError(
+            f"delay table column 'sigma_m' has {int(bad.sum())} non-positive formal error(s) "
+            f"(obs_id {_ids(obs_id[bad])}); formal errors must be > 0"
+        )
+    uniq, counts = np.unique(obs_id, return_counts=True)
+    if (counts > 1).any():
+        raise ValueError(f"delay table has duplicate obs_id {_ids(uniq[counts > 1])}")
+    missing_cat = [c for c in _CATALOG_COLUMNS if c not in catalog.columns]
+    if missing_cat:
+        raise ValueError(f"catalog lacks column(s) {', '.join(missing_cat)}")
+    star_id = delays["star_id"].to_numpy()
+    known = catalog["star_id"].to_numpy()
+    unknown = np.setdiff1d(np.unique(star_id), known)
+    if len(unknown):
+        raise ValueError(
+            f"delay table has {len(unknown)} unknown star id(s) not in the catalog: {_ids(unknown)}"
+        )
+    used = catalog[catalog["star_id"].isin(np.unique(star_id))]
+    vals = used[list(_CATALOG_COLUMNS[1:])].to_numpy(np.float64)
+    bad_rows = ~np.isfinite(vals).all(axis=1)
+    if bad_rows.any():
+        raise ValueError(
+            f"catalog has NaN or infinite parameters for observed star id(s) "
+            f"{_ids(used['star_id'].to_numpy()[bad_rows])}"
+        )
+    if schedule is not None:
+        unknown_t = np.setdiff1d(np.unique(delays["tile_id"].to_numpy()), schedule["tile_id"])
+        if len(unknown_t):
+            raise ValueError(
+                f"delay table has {len(unknown_t)} unknown tile id(s) not in the schedule: "
+                f"{_ids(unknown_t)}"
+            )
+    breg = delays[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
+    length = np.linalg.norm(breg, axis=1)
+    if (length <= 0).any():
+        raise ValueError(f"scheduled baseline B_reg is zero for obs_id {_ids(obs_id[length <= 0])}")
+    tile = delays["tile_id"].to_numpy()
+    order = np.argsort(tile, kind="stable")
+    ts, bs = tile[order], breg[order]
+    first = np.searchsorted(ts, ts)
+    dev = np.max(np.abs(bs - bs[first]), axis=1)
+    # B_reg is the scheduled baseline of the whole tile: it must not vary between its
+    # observations beyond rounding.
+    bad = dev > 1e-12 * np.maximum(length[order], 1.0)
+    if bad.any():
+        raise ValueError(
+            f"scheduled baseline B_reg varies inside tile(s) {_ids(np.unique(ts[bad]))}; "
+            "it must be constant over a tile"
+        )
+
+
+def usable_observations(delays: pd.DataFrame, exclude_flags: int = EXCLUDE_FLAGS) -> np.ndarray:
+    """Boolean mask of observations whose ``flags`` carry none of ``exclude_flags``."""
+    if "flags" not in delays.columns:
+        return np.ones(len(delays), dtype=bool)
+    return (delays["flags"].to_numpy(np.int64) & int(exclude_flags)) == 0
+
+
+def ecliptic_to_icrs(
+    lon_rad: np.ndarray,
+    lat_rad: np.ndarray,
+    pm_lon_mas_per_yr: np.ndarray,
+    pm_lat_mas_per_yr: np.ndarray,
+) -> dict[str, np.ndarray]:
+    """ICRS RA/Dec (degrees) and proper motions (mas/yr) of ecliptic catalog entries.
+
+    Parameters
+    ----------
+    lon_rad, lat_rad : ndarray[N]
+        Ecliptic longitude and latitude (BarycentricMeanEcliptic, equinox J2000), radians.
+    pm_lon_mas_per_yr, pm_lat_mas_per_yr : ndarray[N]
+        μ_λ* (= μ_λ cos β) and μ_β, mas/yr.
+
+    Returns
+    -------
+    dict
+        ``ra_deg``, ``dec_deg``, ``pmra_mas_per_yr`` (μ_α*), ``pmdec_mas_per_yr``.
+    """
+    import astropy.units as u
+    from astropy.coordinates import ICRS, BarycentricMeanEcliptic, SkyCoord
+
+    c = SkyCoord(
+        lon=np.asarray(lon_rad) * u.rad,
+        lat=np.asarray(lat_rad) * u.rad,
+        pm_lon_coslat=np.asarray(pm_lon_mas_per_yr) * u.mas / u.yr,
+        pm_lat=np.asarray(pm_lat_mas_per_yr) * u.mas / u.yr,
+        frame=BarycentricMeanEcliptic(equinox="J2000"),
+    )
+    e = c.transform_to(ICRS())
+    return {
+        "ra_deg": e.ra.to_value(u.deg),
+        "dec_deg": e.dec.to_value(u.deg),
+        "pmra_mas_per_yr": e.pm_ra_cosdec.to_value(u.mas / u.yr),
+        "pmdec_mas_per_yr": e.pm_dec.to_value(u.mas / u.yr),
+    }

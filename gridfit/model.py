@@ -1,0 +1,226 @@
+"""Grid solution (SPEC 13), the observation model and its Jacobian.
+
+In: star parameters (λ, β, μ_λ*, μ_β, ϖ at t_ref, as in :mod:`fullsim.sky`), observation
+times, and per-tile baseline state (scheduled body axes, two rotation angles, offset, length).
+Out: model delays ``d = B_tile · u_star(t) + C_tile`` in metres and their partial derivatives
+with respect to the star and tile updates used by the Gauss–Newton solver.
+
+Parameterisation (choices where SPEC 13 leaves room):
+
+- Star updates are ``(δλ*, δβ, δμ_λ*, δμ_β, δϖ)`` with ``δλ* = δλ cos β``, so that every
+  position unknown is an angle on the sky in radians; proper motions in rad/yr, parallax in
+  rad.
+- The tile baseline is ``B = L x̂`` with ``x̂ = R(θ_y ŷ₀ + θ_z ẑ₀) x̂₀``: the scheduled baseline
+  direction ``x̂₀`` turned by the rotation whose rotation vector is ``θ_y ŷ₀ + θ_z ẑ₀``, with
+  ``ŷ₀, ẑ₀`` the scheduled body ŷ and boresight.  ``(θ_y, θ_z)`` are the tile's two rotation
+  angles ("about ŷ" and "about ẑ"); a rotation about x̂ itself leaves B unchanged and is not a
+  parameter.  The Jacobian is taken with respect to a further small rotation about the
+  *current* axes ``ŷ, ẑ`` (the scheduled axes carried by the same rotation); after each update
+  the new direction is re-expressed as ``(θ_y, θ_z)``, so the parameterisation stays exact
+  however many iterations are taken.
+- ``L`` is the design length ``|B_reg|`` (known exactly); it is a parameter only in the
+  ``global`` and ``per_tile`` options.  ``C`` is a constant delay offset per tile.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from fullsim.sky import position_partials
+
+__all__ = [
+    "orthonormal_axes",
+    "rotate_axes",
+    "rotation_angles",
+    "apply_star_update",
+    "model_delays",
+    "model_and_partials",
+    "TILE_COLUMNS",
+]
+
+# Order of the tile-update columns returned by :func:`model_and_partials`.
+TILE_COLUMNS = ("rot_y", "rot_z", "offset", "length")
+
+
+def _sinc(x: np.ndarray) -> np.ndarray:
+    """sin(x)/x, exact at 0 (numpy's sinc is the normalised one)."""
+    return np.sinc(x / np.pi)
+
+
+def orthonormal_axes(x: np.ndarray, z: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """A right-handed orthonormal triad (x̂, ŷ = ẑ × x̂, ẑ) from a direction and a second axis.
+
+    Parameters
+    ----------
+    x : ndarray[..., 3]
+        Baseline direction (any length, not zero).
+    z : ndarray[..., 3]
+        Boresight (or any vector not parallel to ``x``); its component along x̂ is removed.
+
+    Returns
+    -------
+    x̂, ŷ, ẑ : ndarray[..., 3]
+    """
+    xh = x / np.linalg.norm(x, axis=-1, keepdims=True)
+    zp = z - np.sum(z * xh, axis=-1, keepdims=True) * xh
+    zh = zp / np.linalg.norm(zp, axis=-1, keepdims=True)
+    yh = np.cross(zh, xh)
+    return xh, yh, zh
+
+
+def rotate_axes(
+    x0: np.ndarray, y0: np.ndarray, z0: np.ndarray, rot_y: np.ndarray, rot_z: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Turn a triad by the rotation vector ``rot_y ŷ₀ + rot_z ẑ₀`` (Rodrigues, exact).
+
+    Parameters
+    ----------
+    x0, y0, z0 : ndarray[..., 3]
+        Orthonormal right-handed triad (x̂₀ the scheduled baseline direction).
+    rot_y, rot_z : ndarray[...]
+        Rotation angles about ŷ₀ and ẑ₀, radians.
+
+    Returns
+    -------
+    x, y, z : ndarray[..., 3]
+        The rotated triad.
+
+    Notes
+    -----
+    With ω = (rot_y ŷ₀ + rot_z ẑ₀), θ = |ω|: R v = v cos θ + (ω × v) sinc θ + ω (ω·v)(1 − cos θ)/θ²,
+    and (1 − cos θ)/θ² = ½ sinc²(θ/2), which stays accurate at the 1e-7 rad scale of the tiles.
+    """
+    a = np.asarray(rot_y, dtype=np.float64)[..., None]
+    b = np.asarray(rot_z, dtype=np.float64)[..., None]
+    theta = np.sqrt(a * a + b * b)
+    c = np.cos(theta)
+    s = _sinc(theta)
+    h = 0.5 * _sinc(0.5 * theta) ** 2
+    # ω × x̂₀ = −a ẑ₀ + b ŷ₀; ω × ŷ₀ = −b x̂₀; ω × ẑ₀ = a x̂₀; ω·x̂₀ = 0, ω·ŷ₀ = a, ω·ẑ₀ = b.
+    omega = a * y0 + b * z0
+    x = c * x0 + s * (b * y0 - a * z0)
+    y = c * y0 - s * b * x0 + h * a * omega
+    z = c * z0 + s * a * x0 + h * b * omega
+    return x, y, z
+
+
+def rotation_angles(
+    x: np.ndarray, x0: np.ndarray, y0: np.ndarray, z0: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The angles ``(rot_y, rot_z)`` of the minimal rotation taking x̂₀ to x̂.
+
+    Inverse of :func:`rotate_axes` for the baseline direction: x̂ = cos θ x̂₀ + sinc θ (b ŷ₀ − a ẑ₀).
+
+    Parameters
+    ----------
+    x : ndarray[..., 3]
+        Unit baseline direction.
+    x0, y0, z0 : ndarray[..., 3]
+        Scheduled triad.
+
+    Returns
+    -------
+    rot_y, rot_z : ndarray[...]
+        Radians.
+    """
+    sy = np.sum(x * y0, axis=-1)
+    sz = np.sum(x * z0, axis=-1)
+    cx = np.sum(x * x0, axis=-1)
+    theta = np.arctan2(np.hypot(sy, sz), cx)
+    inv_sinc = 1.0 / _sinc(theta)
+    return -sz * inv_sinc, sy * inv_sinc
+
+
+def apply_star_update(params: np.ndarray, delta: np.ndarray) -> np.ndarray:
+    """Add an update ``(δλ*, δβ, δμ_λ*, δμ_β, δϖ)`` to star parameters.
+
+    Parameters
+    ----------
+    params : ndarray[N, 5]
+        (λ rad, β rad, μ_λ* rad/yr, μ_β rad/yr, ϖ rad).
+    delta : ndarray[N, 5]
+        Update with δλ* = δλ cos β (radians on the sky) at the current β.
+
+    Returns
+    -------
+    ndarray[N, 5]
+        Updated parameters, λ wrapped to [0, 2π).
+    """
+    out = params + delta
+    out[:, 0] = np.mod(params[:, 0] + delta[:, 0] / np.cos(params[:, 1]), 2.0 * np.pi)
+    return out
+
+
+def model_delays(
+    params_obs: np.ndarray,
+    t_s: np.ndarray,
+    t_ref_s: float,
+    x: np.ndarray,
+    length_m: np.ndarray,
+    offset_m: np.ndarray,
+) -> np.ndarray:
+    """Model delays ``L x̂·u(t) + C`` (metres), one per observation.
+
+    Parameters
+    ----------
+    params_obs : ndarray[n, 5]
+        Parameters of each observation's star.
+    t_s : ndarray[n]
+        Observation mid-times, seconds from mission start.
+    t_ref_s : float
+        Catalog reference epoch.
+    x : ndarray[n, 3]
+        Unit baseline direction of each observation's tile.
+    length_m, offset_m : ndarray[n]
+        Baseline length and delay offset of each observation's tile.
+    """
+    u, _ = position_partials(params_obs, t_s, t_ref_s, partials=False)
+    return length_m * np.sum(x * u, axis=-1) + offset_m
+
+
+def model_and_partials(
+    params_obs: np.ndarray,
+    t_s: np.ndarray,
+    t_ref_s: float,
+    x: np.ndarray,
+    y: np.ndarray,
+    z: np.ndarray,
+    length_m: np.ndarray,
+    offset_m: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Model delays and their partials with respect to the star and tile updates.
+
+    Parameters
+    ----------
+    params_obs, t_s, t_ref_s, length_m, offset_m
+        As in :func:`model_delays`.
+    x, y, z : ndarray[n, 3]
+        Current triad of each observation's tile (x̂ the baseline direction).
+
+    Returns
+    -------
+    d : ndarray[n]
+        Model delays, metres.
+    A : ndarray[n, 5]
+        ∂d/∂(δλ*, δβ, δμ_λ*, δμ_β, δϖ), metres per rad (per rad/yr for proper motions).
+    T : ndarray[n, 4]
+        ∂d/∂(rot_y, rot_z, C, L) for a further rotation about the current ŷ, ẑ:
+        (−L ẑ·u, L ŷ·u, 1, x̂·u) (metres per rad, 1, metres per metre).
+
+    Notes
+    -----
+    A small rotation ω turns B into B + ω × B; for ω = α ŷ + γ ẑ, ω × x̂ = −α ẑ + γ ŷ, which
+    gives the two angle columns.  The star columns are L x̂ᵀ ∂u/∂p from
+    :func:`fullsim.sky.position_partials`, the λ column divided by cos β for δλ*.
+    """
+    u, J = position_partials(params_obs, t_s, t_ref_s, partials=True)
+    xu = np.sum(x * u, axis=-1)
+    d = length_m * xu + offset_m
+    A = length_m[:, None] * np.einsum("ni,nik->nk", x, J)
+    A[:, 0] /= np.cos(params_obs[:, 1])
+    T = np.empty((len(d), 4), dtype=np.float64)
+    T[:, 0] = -length_m * np.sum(z * u, axis=-1)
+    T[:, 1] = length_m * np.sum(y * u, axis=-1)
+    T[:, 2] = 1.0
+    T[:, 3] = xu
+    return d, A, T

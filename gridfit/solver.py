@@ -1,0 +1,962 @@
+"""Grid solution (SPEC 13): Gauss–Newton with per-tile elimination.
+
+In: the delay-measurement table (docs/schemas.md), the a-priori catalog, the catalog epoch and
+optionally the a-priori schedule (for the tiles' body axes).  Out: a :class:`GridSolution`
+(scipy style: status, message, iterations, χ², formal errors, timings) with the estimated five
+parameters of every observed star and the three (or four) parameters of every tile.
+
+Method:
+
+1. Model ``d = L x̂_tile · u_star(t) + C_tile`` (:mod:`gridfit.model`), weights 1/σ², start
+   from the a-priori catalog, the scheduled baselines and C = 0.
+2. Each iteration linearises the model, whitens it, and eliminates each tile's parameters by
+   projecting its rows on the orthogonal complement of its tile columns (batched QR over all
+   tiles, padded to the largest tile): the reduced normal matrix is Σ_t Aᵀ(I − P_t)A.
+3. The reduced star system is block-tridiagonal in breadth-first levels of the co-observation
+   graph (:mod:`gridfit.blocks`) and is factorised exactly by blocks.
+4. The six-fold gauge freedom (a rigid rotation of the frame and a uniform spin) is fixed by
+   six hard constraints of no net rotation and no net spin relative to the a-priori catalog,
+   solved exactly as a bordered (Lagrange) system.  The matrix factorised is N + G_E G_Eᵀ with
+   G_E the six gauge modes restricted to the first block's stars: it is positive definite and
+   keeps the block structure, and six further border unknowns make the result exact.
+5. Tile updates are back-substituted; iterate until the largest update is below the
+   tolerance: star angles in µas, proper motions in µas/yr, and each tile's update by the
+   largest change it makes in its modelled delays, as an angle over the baseline (δd/L; for
+   the offset alone δC/L).  Measuring the tiles through their delays, not their raw angles,
+   is deliberate: a tile with few, clustered targets has a combination of angle and offset
+   that its data hardly fix (formal error ~1 mas); that combination jitters between
+   iterations at the float64 floor of 10 m delays (1 ulp ≈ 2e-15 m ≈ 4e-5 µas) times its
+   formal error, ~0.01 µas, and can never go below 1e-3 µas, while its effect on every delay
+   (all the stars ever see) is at the floor.  The raw tile-angle and offset updates are
+   reported in ``extra["update_breakdown_uas"]``.
+6. Formal errors: the diagonal of the constrained covariance (the inverse of the bordered
+   normal matrix), from the selected inverse of the blocks plus the low-rank border terms;
+   tile errors include their correlation with the stars of the tile.
+
+Choices where SPEC 13 leaves room: see :mod:`gridfit.model` for the parameterisation.  The
+no-net-rotation/spin conditions are Σ_i M_iᵀ Δ_i = 0 over the observed stars with uniform
+weights, Δ_i = (Δλ cos β_apriori, Δβ) of the positions at t_ref (and the proper-motion
+differences for the spin), M_i the 2×3 map from a rotation vector to (δλ*, δβ): the standard
+Hipparcos/Gaia frame conditions.  Tiles with no more observations than parameters carry no
+information on the stars and are left out (listed in ``excluded_tiles``); stars with fewer than
+``min_obs_per_star`` observations, or a network that is not connected, are errors.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+
+import numpy as np
+import pandas as pd
+from scipy.sparse import coo_matrix
+from scipy.sparse.csgraph import connected_components, shortest_path
+from tqdm.auto import tqdm
+
+from fullsim.sky import MAS_RAD, UAS_RAD, catalog_params, east_north, unit_vector
+from gridfit._threads import blas_threads as _blas_threads
+from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
+from gridfit.io import usable_observations, validate_delays
+from gridfit.model import (
+    apply_star_update,
+    model_and_partials,
+    model_delays,
+    orthonormal_axes,
+    rotate_axes,
+    rotation_angles,
+)
+
+__all__ = ["GridSolution", "GridFitError", "solve", "gauge_modes", "BASELINE_OPTIONS"]
+
+BASELINE_OPTIONS = ("fixed", "global", "per_tile")
+STAR_COLUMNS = ("lon", "lat", "pm_lon", "pm_lat", "plx")
+GAUGE_TEXT = (
+    "no net rotation and no net spin relative to the a-priori catalog "
+    "(six constraints, uniform weights over the {n} observed stars)"
+)
+
+
+class GridFitError(ValueError):
+    """The grid solution cannot be computed from these inputs (message says why)."""
+
+
+@dataclass
+class GridSolution:
+    """Result of :func:`solve` (in the manner of ``scipy.optimize.OptimizeResult``).
+
+    Units: star parameters as in :func:`fullsim.sky.catalog_params` (rad, rad, rad/yr, rad/yr,
+    rad); formal errors of (λ*, β, μ_λ*, μ_β, ϖ) in rad, rad, rad/yr, rad/yr, rad, with
+    λ* = λ cos β; tile parameters (rot_y rad, rot_z rad, offset m, length m).
+    """
+
+    status: int
+    success: bool
+    message: str
+    iterations: int
+    chi2: float
+    chi2_reduced: float
+    dof: int
+    n_observations: int
+    n_stars: int
+    n_tiles: int
+    max_last_update_uas: float
+    update_history_uas: list
+    chi2_history: list
+    condition: dict
+    timings: dict
+    gauge: str
+    baseline_length: str
+    t_ref_s: float
+    star_id: np.ndarray
+    params: np.ndarray
+    formal_errors: np.ndarray
+    star_n_obs: np.ndarray
+    tile_id: np.ndarray
+    tile_n_obs: np.ndarray
+    tile_params: np.ndarray
+    tile_formal_errors: np.ndarray
+    global_length_m: float
+    global_length_sigma_m: float
+    obs_id: np.ndarray
+    residuals_m: np.ndarray
+    excluded_tiles: np.ndarray
+    n_obs_flagged: int
+    extra: dict = field(default_factory=dict)
+
+    def catalog_frame(self, catalog: pd.DataFrame | None = None) -> pd.DataFrame:
+        """The estimated catalog (catalog schema of docs/schemas.md) with formal errors.
+
+        Parameters
+        ----------
+        catalog : DataFrame, optional
+            A catalog to take ``is_guide`` and ``mag`` from (matched by ``star_id``).
+        """
+        p, s = self.params, self.formal_errors
+        df = pd.DataFrame(
+            {
+                "star_id": self.star_id.astype(np.int64),
+                "lon_rad": p[:, 0],
+                "lat_rad": p[:, 1],
+                "pm_lon_mas_per_yr": p[:, 2] / MAS_RAD,
+                "pm_lat_mas_per_yr": p[:, 3] / MAS_RAD,
+                "plx_mas": p[:, 4] / MAS_RAD,
+                "sigma_lon_uas": s[:, 0] / UAS_RAD,
+                "sigma_lat_uas": s[:, 1] / UAS_RAD,
+                "sigma_pm_lon_uas_per_yr": s[:, 2] / UAS_RAD,
+                "sigma_pm_lat_uas_per_yr": s[:, 3] / UAS_RAD,
+                "sigma_plx_uas": s[:, 4] / UAS_RAD,
+                "n_obs": self.star_n_obs.astype(np.int64),
+            }
+        )
+        if catalog is not None:
+            extra = catalog.set_index("star_id").reindex(self.star_id)
+            pos = 1
+            for col in ("is_guide", "mag"):
+                if col in extra.columns:
+                    df.insert(pos, col, extra[col].to_numpy())
+                    pos += 1
+        return df
+
+    def tiles_frame(self) -> pd.DataFrame:
+        """The estimated tile parameters with formal errors, one row per tile fitted."""
+        t, s = self.tile_params, self.tile_formal_errors
+        return pd.DataFrame(
+            {
+                "tile_id": self.tile_id.astype(np.int64),
+                "n_obs": self.tile_n_obs.astype(np.int64),
+                "rot_y_rad": t[:, 0],
+                "rot_z_rad": t[:, 1],
+                "offset_m": t[:, 2],
+                "length_m": t[:, 3],
+                "sigma_rot_y_uas": s[:, 0] / UAS_RAD,
+                "sigma_rot_z_uas": s[:, 1] / UAS_RAD,
+                "sigma_offset_m": s[:, 2],
+                "sigma_length_m": s[:, 3],
+            }
+        )
+
+
+def gauge_modes(params: np.ndarray) -> np.ndarray:
+    """The six gauge modes (rotation, spin) in the star-update space.
+
+    Parameters
+    ----------
+    params : ndarray[N, 5]
+        Star parameters; their positions define the local frames.
+
+    Returns
+    -------
+    G : ndarray[5 N, 6]
+        Columns 0–2: a rotation about the ecliptic x, y, z axes by 1 rad
+        (δλ* = ε·q̂, δβ = −ε·p̂); columns 3–5: a spin of 1 rad/yr (the same on μ_λ*, μ_β).
+        Rows in star-major order (star i's five updates at rows 5i..5i+4).
+    """
+    p, q = east_north(params[:, 0], params[:, 1])
+    n = len(params)
+    G = np.zeros((n, 5, 6))
+    G[:, 0, 0:3] = q
+    G[:, 1, 0:3] = -p
+    G[:, 2, 3:6] = q
+    G[:, 3, 3:6] = -p
+    return G.reshape(5 * n, 6)
+
+
+@dataclass
+class _Network:
+    """Index structures of one problem, built once (internal)."""
+
+    n_s: int
+    n_t: int
+    n_max: int
+    star_obs: np.ndarray  # [n_obs] internal star index of each observation
+    tile_obs: np.ndarray  # [n_obs] internal tile index
+    slot_obs: np.ndarray  # [n_obs] position inside its tile
+    slots: np.ndarray  # [n_t, n_max] observation index or n_obs (padding)
+    blocks: list  # star index ranges (start, stop) per block
+    pair_t: np.ndarray  # pair contributions (tile, i, j) with s_i >= s_j, sorted by uid
+    pair_i: np.ndarray
+    pair_j: np.ndarray
+    pair_uid: np.ndarray
+    uniq_sa: np.ndarray  # unique star pairs (s_a >= s_b)
+    uniq_sb: np.ndarray
+    group_starts: np.ndarray  # first contribution of each unique pair
+    targets: list  # per block target: (kind, k, uid array, flat index array [u, 25])
+
+
+def _pseudo_peripheral_levels(adj) -> np.ndarray:
+    """Breadth-first levels from a pseudo-peripheral star (two sweeps)."""
+    d0 = shortest_path(adj, unweighted=True, indices=0, directed=False)
+    root = int(np.argmax(d0))
+    d1 = shortest_path(adj, unweighted=True, indices=root, directed=False)
+    return d1.astype(np.int64)
+
+
+def _build_network(
+    star_obs0: np.ndarray,
+    tile_obs: np.ndarray,
+    n_s: int,
+    n_t: int,
+    star_ids: np.ndarray,
+    min_block_stars: int = 16,
+) -> tuple[_Network, np.ndarray]:
+    """Order the stars by breadth-first levels and precompute the pair structure.
+
+    Returns the network (with stars renumbered) and ``perm`` with ``perm[new] = old``.
+    """
+    n_obs = len(star_obs0)
+    order = np.argsort(tile_obs, kind="stable")
+    counts = np.bincount(tile_obs, minlength=n_t)
+    starts = np.concatenate([[0], np.cumsum(counts)])
+    slot_sorted = np.arange(n_obs) - starts[tile_obs[order]]
+    slot_obs = np.empty(n_obs, dtype=np.int64)
+    slot_obs[order] = slot_sorted
+    n_max = int(counts.max())
+    slots = np.full((n_t, n_max), n_obs, dtype=np.int64)
+    slots[tile_obs, slot_obs] = np.arange(n_obs)
+
+    # Co-observation graph: stars i, j linked when a tile observed both.
+    si = np.where(slots < n_obs, np.append(star_obs0, -1)[slots], -1)
+    valid = si >= 0
+    a = np.broadcast_to(si[:, :, None], (n_t, n_max, n_max))
+    b = np.broadcast_to(si[:, None, :], (n_t, n_max, n_max))
+    m = (a >= 0) & (b >= 0)
+    adj = coo_matrix((np.ones(int(m.sum())), (a[m], b[m])), shape=(n_s, n_s)).tocsr()
+    n_comp, labels = connected_components(adj, directed=False)
+    if n_comp > 1:
+        sizes = np.bincount(labels)
+        small = np.argsort(sizes)[:-1]
+        lonely = star_ids[np.isin(labels, small)]
+        raise GridFitError(
+            f"the observation network is not connected: {n_comp} separate parts of "
+            f"{sorted(sizes.tolist(), reverse=True)[:8]} stars (no tile links them); stars "
+            f"outside the largest part include {', '.join(str(int(x)) for x in lonely[:8])}. "
+            "The grid needs one linked network of overlapping fields"
+        )
+    levels = _pseudo_peripheral_levels(adj) if n_s > 1 else np.zeros(1, dtype=np.int64)
+    # Merge consecutive levels into blocks of at least min_block_stars (still tridiagonal);
+    # the first block also carries the gauge-fixing patch, which needs a few stars.
+    lev_sizes = np.bincount(levels)
+    block_of_level = np.empty(len(lev_sizes), dtype=np.int64)
+    k, acc = 0, 0
+    for lev, size in enumerate(lev_sizes):
+        if acc >= min_block_stars:
+            k, acc = k + 1, 0
+        block_of_level[lev] = k
+        acc += size
+    if acc < min_block_stars and k > 0:
+        block_of_level[block_of_level == k] = k - 1
+        k -= 1
+    blk_old = block_of_level[levels]
+    perm = np.lexsort((np.arange(n_s), levels, blk_old))  # perm[new] = old
+    inv = np.empty(n_s, dtype=np.int64)
+    inv[perm] = np.arange(n_s)
+    star_obs = inv[star_obs0]
+    blk = blk_old[perm]
+    n_blocks = int(blk.max()) + 1
+    bstart = np.searchsorted(blk, np.arange(n_blocks))
+    bstop = np.searchsorted(blk, np.arange(n_blocks), side="right")
+    blocks = [(int(bstart[k]), int(bstop[k])) for k in range(n_blocks)]
+
+    # Pair contributions (t, i, j) with s_i >= s_j inside each tile.
+    si = np.where(valid, np.append(star_obs, -1)[slots], -1)
+    a = si[:, :, None]
+    b = si[:, None, :]
+    m = (a >= 0) & (b >= 0) & (a >= b)
+    pt, pi, pj = np.nonzero(m)
+    sa, sb = si[pt, pi], si[pt, pj]
+    key = sa * n_s + sb
+    order = np.argsort(key, kind="stable")
+    pt, pi, pj, key = pt[order], pi[order], pj[order], key[order]
+    uniq, group_starts, uid = np.unique(key, return_index=True, return_inverse=True)
+    usa, usb = uniq // n_s, uniq % n_s
+    ka, kb = blk[usa], blk[usb]
+    if np.any((ka - kb > 1) | (ka < kb)):
+        raise AssertionError("breadth-first ordering left a coupling outside the tridiagonal")
+    targets = []
+    comps = np.arange(5)
+    for k in range(n_blocks):
+        for kind, sel in (("diag", (ka == k) & (kb == k)), ("sub", (ka == k + 1) & (kb == k))):
+            u_idx = np.flatnonzero(sel)
+            if kind == "sub" and k == n_blocks - 1:
+                continue
+            la = usa[u_idx] - (bstart[k + 1] if kind == "sub" else bstart[k])
+            lb = usb[u_idx] - bstart[k]
+            ncols = 5 * (bstop[k] - bstart[k])
+            rows = 5 * la[:, None, None] + comps[None, :, None]
+            cols = 5 * lb[:, None, None] + comps[None, None, :]
+            targets.append((kind, k, u_idx, (rows * ncols + cols).reshape(-1, 25)))
+    net = _Network(
+        n_s=n_s,
+        n_t=n_t,
+        n_max=n_max,
+        star_obs=star_obs,
+        tile_obs=tile_obs,
+        slot_obs=slot_obs,
+        slots=slots,
+        blocks=blocks,
+        pair_t=pt,
+        pair_i=pi,
+        pair_j=pj,
+        pair_uid=uid.astype(np.int64),
+        uniq_sa=usa,
+        uniq_sb=usb,
+        group_starts=group_starts.astype(np.int64),
+        targets=targets,
+    )
+    return net, perm
+
+
+def _chunks(group_starts: np.ndarray, n_total: int, size: int) -> list[tuple[int, int, int, int]]:
+    """Contribution ranges cut at unique-pair boundaries: (c0, c1, u0, u1)."""
+    out = []
+    n_u = len(group_starts)
+    u0 = 0
+    while u0 < n_u:
+        c0 = int(group_starts[u0])
+        u1 = int(np.searchsorted(group_starts, c0 + size, side="right"))
+        u1 = max(u1, u0 + 1)
+        c1 = int(group_starts[u1]) if u1 < n_u else n_total
+        out.append((c0, c1, u0, u1))
+        u0 = u1
+    return out
+
+
+@dataclass
+class _Linear:
+    """One linearisation, whitened and padded per tile (internal)."""
+
+    At: np.ndarray  # [n_t, n_max, 5]
+    U: np.ndarray  # [n_t, n_max, p]  orthonormal basis of the tile columns
+    R: np.ndarray  # [n_t, p, p]
+    rt: np.ndarray  # [n_t, n_max] whitened residuals
+    gt: np.ndarray | None  # [n_t, n_max] whitened global-length column
+    Tt: np.ndarray  # [n_t, n_max, p] unwhitened tile columns
+    chi2: float
+
+
+def solve(
+    delays: pd.DataFrame,
+    catalog: pd.DataFrame,
+    t_ref_s: float,
+    schedule: pd.DataFrame | None = None,
+    *,
+    baseline_length: str = "fixed",
+    tolerance_uas: float = 1e-3,
+    max_iterations: int = 10,
+    formal_errors: bool = True,
+    diagnostics: bool = True,
+    min_obs_per_star: int = 6,
+    exclude_flags: int = 0b011,
+    progress: bool = False,
+    chunk_pairs: int = 400_000,
+    blas_threads: int | None = 1,
+) -> GridSolution:
+    """Solve the global grid (SPEC 13).
+
+    Parameters
+    ----------
+    delays : DataFrame
+        Delay-measurement table (docs/schemas.md); ``true_*`` columns are never read.
+    catalog : DataFrame
+        A-priori catalog (catalog schema) holding every observed star: the starting point
+        and the reference of the no-net-rotation/spin conditions.
+    t_ref_s : float
+        Catalog reference epoch, seconds from mission start.
+    schedule : DataFrame, optional
+        A-priori schedule; its ``boresight_*`` columns give the tiles' ẑ axes (else ẑ is
+        the mean target direction made perpendicular to B_reg).
+    baseline_length : {"fixed", "global", "per_tile"}
+        Design length (default, SPEC 13), one global length parameter, or a length per tile
+        (diagnostic only: it frees each tile's scale).
+    tolerance_uas : float
+        Stop when the largest update is below this: star parameters in µas (µas/yr), tile
+        parameters by the largest change they make in any of their modelled delays, as an
+        angle over the baseline (δd/L in µas; for the offset this is δC/L).
+    max_iterations : int
+        Gauss–Newton iterations at most.
+    formal_errors : bool
+        Compute the formal errors (selected inverse); without them they are NaN.
+    diagnostics : bool
+        Estimate the condition number and the gauge-mode Rayleigh quotients (a few dozen
+        extra solves).
+    min_obs_per_star : int
+        Fewer observations of a star is an error (five parameters need redundancy).
+    exclude_flags : int
+        Observations with any of these flag bits are left out (lock loss, closure).
+    progress : bool
+        Show tqdm progress bars.
+    chunk_pairs : int
+        Pair contributions assembled at once (memory: ~250 bytes each).
+    blas_threads : int or None
+        BLAS threads during the solve (``None``: the library default).  One by default: the
+        blocks are small enough that threads gain little, and on a shared machine they can
+        cost a factor of four (see :mod:`gridfit._threads`).
+
+    Returns
+    -------
+    GridSolution
+
+    Raises
+    ------
+    ValueError
+        Bad inputs (see :func:`gridfit.io.validate_delays`), too few observations of a star,
+        a network that is not connected, or a normal matrix that is not positive definite
+        (:class:`GridFitError`, naming the star).
+    """
+    with _blas_threads(blas_threads):
+        return _solve(
+            delays,
+            catalog,
+            t_ref_s,
+            schedule,
+            baseline_length=baseline_length,
+            tolerance_uas=tolerance_uas,
+            max_iterations=max_iterations,
+            formal_errors=formal_errors,
+            diagnostics=diagnostics,
+            min_obs_per_star=min_obs_per_star,
+            exclude_flags=exclude_flags,
+            progress=progress,
+            chunk_pairs=chunk_pairs,
+        )
+
+
+def _solve(
+    delays,
+    catalog,
+    t_ref_s,
+    schedule,
+    *,
+    baseline_length,
+    tolerance_uas,
+    max_iterations,
+    formal_errors,
+    diagnostics,
+    min_obs_per_star,
+    exclude_flags,
+    progress,
+    chunk_pairs,
+) -> GridSolution:
+    """The body of :func:`solve` (same arguments)."""
+    t_start = time.perf_counter()
+    timings: dict[str, float] = {}
+    if baseline_length not in BASELINE_OPTIONS:
+        raise ValueError(
+            f"baseline_length = {baseline_length!r}: allowed {', '.join(BASELINE_OPTIONS)}"
+        )
+    validate_delays(delays, catalog, schedule)
+    keep = usable_observations(delays, exclude_flags)
+    n_flagged = int((~keep).sum())
+    d_all = delays.loc[keep]
+    if len(d_all) == 0:
+        raise GridFitError("every observation is flagged; nothing to fit")
+    n_tp = 4 if baseline_length == "per_tile" else 3
+    has_global = baseline_length == "global"
+
+    # Tiles: leave out those with no more observations than tile parameters.
+    tile_ids_all, tile_counts = np.unique(d_all["tile_id"].to_numpy(), return_counts=True)
+    small = tile_ids_all[tile_counts <= n_tp]
+    d = d_all[~d_all["tile_id"].isin(small)]
+    if len(d) == 0:
+        raise GridFitError(f"no tile has more than {n_tp} observations; nothing to fit")
+    tile_ids, first_obs, tile_obs = np.unique(
+        d["tile_id"].to_numpy(), return_index=True, return_inverse=True
+    )
+    star_ids, star_obs0 = np.unique(d["star_id"].to_numpy(), return_inverse=True)
+    n_t, n_s, n_obs = len(tile_ids), len(star_ids), len(d)
+    star_n_obs0 = np.bincount(star_obs0, minlength=n_s)
+    net, perm = _build_network(star_obs0, tile_obs, n_s, n_t, star_ids)
+    few = star_n_obs0 < min_obs_per_star
+    if few.any():
+        raise GridFitError(
+            f"{int(few.sum())} star(s) have fewer than {min_obs_per_star} usable observations "
+            f"(star_id {', '.join(str(int(s)) for s in star_ids[few][:8])}"
+            f"{', ...' if few.sum() > 8 else ''}); five parameters per star need more"
+        )
+    star_ids = star_ids[perm]
+    star_n_obs = star_n_obs0[perm]
+
+    t_obs = d["t_mid_s"].to_numpy(np.float64)
+    delay_obs = d["delay_m"].to_numpy(np.float64)
+    w_obs = 1.0 / d["sigma_m"].to_numpy(np.float64)
+    breg = d[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
+    b_tile = breg[first_obs]
+    length0 = np.linalg.norm(b_tile, axis=1)
+
+    cat = catalog.set_index("star_id").loc[star_ids].reset_index()
+    p_ap = catalog_params(cat)
+    if schedule is not None:
+        srows = schedule.drop_duplicates("tile_id").set_index("tile_id").loc[tile_ids]
+        zb = srows[["boresight_x", "boresight_y", "boresight_z"]].to_numpy(np.float64)
+        if np.any(np.abs(np.sum(b_tile * zb, axis=1)) > 1e-9 * length0):
+            raise ValueError("the schedule's boresight is not perpendicular to B_reg in some tiles")
+    else:
+        # Without a schedule, ẑ is the mean target direction of the tile (⊥ B_reg below).
+        u_ap = unit_vector(p_ap[:, 0], p_ap[:, 1])
+        zb = np.zeros((n_t, 3))
+        np.add.at(zb, tile_obs, u_ap[net.star_obs])
+    x0, y0, z0 = orthonormal_axes(b_tile, zb)
+    timings["setup_s"] = time.perf_counter() - t_start
+
+    # State.
+    params = p_ap.copy()
+    rot = np.zeros((n_t, 2))
+    offset = np.zeros(n_t)
+    length = length0.copy()
+    g_length = 0.0  # global length correction (m), "global" option
+    cos_ap = np.cos(p_ap[:, 1])
+
+    def tile_state():
+        x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])
+        return x, y, z, length + g_length
+
+    def linearise() -> _Linear:
+        x, y, z, L = tile_state()
+        dmod, A, T = _model_rows(params, t_obs, t_ref_s, net, x, y, z, L, offset)
+        r = (delay_obs - dmod) * w_obs
+        A *= w_obs[:, None]
+        T *= w_obs[:, None]
+
+        def pad(v):
+            # Per-tile arrays [n_t, n_max, ...]; padding slots index an appended zero row.
+            return np.concatenate([v, np.zeros((1,) + v.shape[1:])])[net.slots]
+
+        At = pad(A)
+        Tt = pad(T[:, :n_tp])
+        rt = pad(r)
+        gt = pad(T[:, 3]) if has_global else None
+        U, R = np.linalg.qr(Tt)
+        T_raw = Tt / np.append(w_obs, 1.0)[net.slots][..., None]
+        diagR = np.abs(np.diagonal(R, axis1=1, axis2=2))
+        scale = np.linalg.norm(Tt, axis=1)
+        bad = np.any(diagR <= 1e-10 * np.maximum(scale, 1e-300), axis=1)
+        if bad.any():
+            raise GridFitError(
+                f"tile(s) {', '.join(str(int(t)) for t in tile_ids[bad][:8])}: the observations "
+                f"cannot determine the tile's {n_tp} parameters (degenerate geometry)"
+            )
+        return _Linear(At, U, R, rt, gt, T_raw, float(r @ r))
+
+    def project(U, v):
+        return v - np.einsum("tip,tp->ti", U, np.einsum("tip,ti->tp", U, v))
+
+    n_x = 5 * n_s
+    b0, b1 = net.blocks[0]
+    patch = np.zeros(n_x, dtype=bool)
+    patch[5 * b0 : 5 * b1] = True
+
+    def assemble(lin: _Linear):
+        """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
+        t0 = time.perf_counter()
+        valid = net.slots < n_obs
+        qr_res = project(lin.U, lin.rt)
+        b_s = np.zeros((n_s, 5))
+        sv = np.append(net.star_obs, 0)[net.slots][valid]
+        for c in range(5):
+            b_s[:, c] = np.bincount(sv, lin.At[..., c][valid] * qr_res[valid], minlength=n_s)
+        border = {}
+        if has_global:
+            qg = project(lin.U, lin.gt)
+            n_sg = np.zeros((n_s, 5))
+            for c in range(5):
+                n_sg[:, c] = np.bincount(sv, lin.At[..., c][valid] * qg[valid], minlength=n_s)
+            border = dict(
+                n_sg=n_sg.reshape(-1),
+                n_gg=float(np.sum(lin.gt * qg)),
+                b_g=float(np.sum(lin.gt * qr_res)),
+            )
+        acc = np.empty((len(net.uniq_sa), 25))
+        chunks = _chunks(net.group_starts, len(net.pair_t), chunk_pairs)
+        for c0, c1, u0, u1 in tqdm(
+            chunks,
+            desc="assembly",
+            unit="chunk",
+            disable=not progress or len(chunks) < 4,
+            leave=False,
+        ):
+            t, i, j = net.pair_t[c0:c1], net.pair_i[c0:c1], net.pair_j[c0:c1]
+            q = (i == j) - np.einsum("cp,cp->c", lin.U[t, i], lin.U[t, j])
+            ai = lin.At[t, i] * q[:, None]
+            vals = (ai[:, :, None] * lin.At[t, j][:, None, :]).reshape(-1, 25)
+            acc[u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=0)
+        sizes = [5 * (s1 - s0) for s0, s1 in net.blocks]
+        diag = [np.zeros((s, s)) for s in sizes]
+        sub = [np.zeros((sizes[k + 1], sizes[k])) for k in range(len(sizes) - 1)]
+        for kind, k, u_idx, flat in net.targets:
+            target = diag[k] if kind == "diag" else sub[k]
+            target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
+        for k in range(len(diag)):
+            Dk = np.tril(diag[k])
+            diag[k] = Dk + np.tril(Dk, -1).T
+        timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
+        return diag, sub, b_s.reshape(-1), border
+
+    def constraints():
+        """Scaled gauge modes of the current update and the rhs of the six constraints."""
+        G = gauge_modes(p_ap).reshape(n_s, 5, 6)
+        # The constraints are on Δλ cos β_apriori; the unknown is δλ cos β_current.
+        G[:, 0, :] *= (cos_ap / np.cos(params[:, 1]))[:, None]
+        dl = np.mod(params[:, 0] - p_ap[:, 0] + np.pi, 2.0 * np.pi) - np.pi
+        delta = np.stack(
+            [
+                dl * cos_ap,
+                params[:, 1] - p_ap[:, 1],
+                params[:, 2] - p_ap[:, 2],
+                params[:, 3] - p_ap[:, 3],
+                np.zeros(n_s),
+            ],
+            axis=1,
+        )
+        current = gauge_modes(p_ap).T @ delta.reshape(-1)
+        return G.reshape(n_x, 6), -current
+
+    history: list[float] = []
+    breakdown: list[dict] = []
+    chi2_hist: list[float] = []
+    status, message = 1, f"maximum number of iterations ({max_iterations}) reached"
+    fac = None
+    lin = None
+    border_solution = None
+    bar = tqdm(total=max_iterations, desc="gridfit", unit="it", disable=not progress, leave=False)
+    iterations = 0
+    while iterations < max_iterations:
+        iterations += 1
+        t0 = time.perf_counter()
+        lin = linearise()
+        chi2_hist.append(lin.chi2)
+        timings["linearise_s"] = timings.get("linearise_s", 0.0) + time.perf_counter() - t0
+        diag, sub, b_s, border = assemble(lin)
+        G, c = constraints()
+        d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
+        d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
+        scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
+        Gs = G * scale_cols
+        cs = c * scale_cols
+        GE = np.where(patch[:, None], Gs, 0.0)
+        GE0 = GE[5 * b0 : 5 * b1]
+        diag[0] += GE0 @ GE0.T
+        t0 = time.perf_counter()
+        try:
+            fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+        except NotPositiveDefiniteError as exc:
+            s_bad = exc.index // 5
+            raise GridFitError(
+                f"the reduced normal matrix is not positive definite at star_id "
+                f"{int(star_ids[min(s_bad, n_s - 1)])} ({STAR_COLUMNS[exc.index % 5]}): its "
+                "observations do not determine its five parameters"
+            ) from None
+        del diag, sub
+        timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
+        t0 = time.perf_counter()
+        cols = [Gs, GE]
+        if has_global:
+            cols.insert(0, border["n_sg"][:, None])
+        Acol = np.concatenate(cols, axis=1)
+        # Bordered (exact Lagrange) solve.  With Z = (N + G_E G_Eᵀ)⁻¹ and the border columns
+        # A = [n_sg, G, G_E]: x = Z (b + A v), v = (−δg, −λ, μ) with λ the multipliers and
+        # μ = G_Eᵀx; the conditions n_gsᵀx + n_gg δg = b_g, Gᵀx = c and G_Eᵀx = μ give
+        # (AᵀZA − E) v = (b_g, c, 0) − AᵀZb with E = diag(n_gg, 0₆, I₆).
+        ZA = fac.solve(Acol)
+        Zb = fac.solve(b_s)
+        n_b = Acol.shape[1]
+        E = np.zeros((n_b, n_b))
+        rhs = np.zeros(n_b)
+        o = 0
+        if has_global:
+            E[0, 0] = border["n_gg"]
+            rhs[0] = border["b_g"]
+            o = 1
+        rhs[o : o + 6] = cs
+        E[o + 6 :, o + 6 :] = np.eye(6)
+        M = Acol.T @ ZA - E
+        M = 0.5 * (M + M.T)
+        rhs = rhs - Acol.T @ Zb
+        # Column-norm equilibration: the six μ rows can have a near-zero diagonal.
+        sc = 1.0 / np.sqrt(np.linalg.norm(M, axis=0))
+        v = sc * np.linalg.solve(M * sc[:, None] * sc[None, :], rhs * sc)
+        dx = Zb + ZA @ v
+        dg = -v[0] if has_global else 0.0
+        border_solution = dict(Acol=Acol, ZA=ZA, M=M, n_b=n_b)
+        # Back-substitution of the tile updates.
+        dxs = dx.reshape(n_s, 5)
+        xs_pad = np.concatenate([dxs, np.zeros((1, 5))])[np.append(net.star_obs, n_s)[net.slots]]
+        zres = lin.rt - np.einsum("tik,tik->ti", lin.At, xs_pad)
+        if has_global:
+            zres = zres - lin.gt * dg
+        wt = np.einsum("tip,ti->tp", lin.U, zres)
+        dy = np.linalg.solve(lin.R, wt[..., None])[..., 0]
+        timings["solve_s"] = timings.get("solve_s", 0.0) + time.perf_counter() - t0
+
+        # Largest update in µas (µas/yr); offsets and lengths as δC/L, δL/L.
+        L_now = length + g_length
+        # Tiles count by the largest change they make in any of their modelled delays, as an
+        # angle over the baseline (the brief's δC/L generalised): a poorly determined
+        # combination of a tile's angles and offset jitters at the float64 floor of the
+        # delays (1 ulp of 10 m ≈ 4e-5 µas) times its formal error, far above 1e-3 µas for
+        # some tiles, while its effect on the delays — all the stars see — is at that floor.
+        dd = np.einsum("tip,tp->ti", lin.Tt, dy)
+        if has_global:
+            dd = dd + lin.gt / np.append(w_obs, 1.0)[net.slots] * dg
+        upd = {
+            "star_position": np.abs(dxs[:, :2]).max() / UAS_RAD,
+            "star_pm": np.abs(dxs[:, 2:4]).max() / UAS_RAD,
+            "star_plx": np.abs(dxs[:, 4]).max() / UAS_RAD,
+            "tile_delay": np.abs(dd / L_now[:, None]).max() / UAS_RAD,
+        }
+        max_upd = float(max(upd.values()))
+        upd["tile_angles"] = np.abs(dy[:, :2]).max() / UAS_RAD
+        upd["tile_offset"] = np.abs(dy[:, 2] / L_now).max() / UAS_RAD
+        if n_tp == 4:
+            upd["tile_length"] = np.abs(dy[:, 3] / L_now).max() / UAS_RAD
+        if has_global:
+            upd["global_length"] = abs(dg) / np.mean(length0) / UAS_RAD
+        history.append(max_upd)
+        breakdown.append({k: float(v) for k, v in upd.items()})
+
+        # Apply: stars, then tile rotations re-expressed about the scheduled axes.
+        params = apply_star_update(params, dxs)
+        x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])[:3]
+        xn = rotate_axes(x, y, z, dy[:, 0], dy[:, 1])[0]
+        rot = np.stack(rotation_angles(xn, x0, y0, z0), axis=1)
+        offset = offset + dy[:, 2]
+        if n_tp == 4:
+            length = length + dy[:, 3]
+        g_length += dg
+        bar.set_postfix(max_update_uas=f"{max_upd:.3g}", chi2=f"{lin.chi2:.4g}")
+        bar.update(1)
+        if max_upd < tolerance_uas:
+            status = 0
+            message = (
+                f"converged: largest update {max_upd:.3g} µas < tolerance {tolerance_uas:g} µas"
+            )
+            break
+    bar.close()
+
+    # Final residuals and χ².
+    x, y, z, L = tile_state()
+    dmod = model_delays(
+        params[net.star_obs],
+        t_obs,
+        t_ref_s,
+        x[net.tile_obs],
+        L[net.tile_obs],
+        offset[net.tile_obs],
+    )
+    resid = delay_obs - dmod
+    chi2 = float(np.sum((resid * w_obs) ** 2))
+    n_par = 5 * n_s + n_tp * n_t + (1 if has_global else 0)
+    dof = n_obs - n_par + 6
+
+    sig_x = np.full((n_s, 5), np.nan)
+    sig_t = np.full((n_t, 4), np.nan)
+    sig_g = np.nan
+    if n_tp == 3:
+        sig_t[:, 3] = 0.0
+    condition: dict = {
+        "n_blocks": len(net.blocks),
+        "max_block_params": int(max(5 * (s1 - s0) for s0, s1 in net.blocks)),
+    }
+    if formal_errors:
+        t0 = time.perf_counter()
+        sig_x, sig_t_est, sig_g = _formal_errors(fac, border_solution, lin, net, n_tp, has_global)
+        sig_t[:, :n_tp] = sig_t_est
+        if has_global:
+            sig_t[:, 3] = sig_g
+        timings["formal_errors_s"] = time.perf_counter() - t0
+    if diagnostics:
+        t0 = time.perf_counter()
+        condition.update(_condition(fac, border_solution, gauge_modes(params), net, n_x))
+        timings["diagnostics_s"] = time.perf_counter() - t0
+    timings["total_s"] = time.perf_counter() - t_start
+
+    tile_params = np.column_stack([rot, offset, length + g_length])
+    order_obs = d["obs_id"].to_numpy()
+    return GridSolution(
+        status=status,
+        success=status == 0,
+        message=message,
+        iterations=iterations,
+        chi2=chi2,
+        chi2_reduced=chi2 / dof if dof > 0 else float("nan"),
+        dof=int(dof),
+        n_observations=int(n_obs),
+        n_stars=int(n_s),
+        n_tiles=int(n_t),
+        max_last_update_uas=history[-1],
+        update_history_uas=history,
+        chi2_history=chi2_hist,
+        condition=condition,
+        timings=timings,
+        gauge=GAUGE_TEXT.format(n=n_s),
+        baseline_length=baseline_length,
+        t_ref_s=float(t_ref_s),
+        star_id=star_ids,
+        params=params,
+        formal_errors=sig_x,
+        star_n_obs=star_n_obs,
+        tile_id=tile_ids,
+        tile_n_obs=np.bincount(tile_obs, minlength=n_t),
+        tile_params=tile_params,
+        tile_formal_errors=sig_t,
+        global_length_m=float(np.mean(length0) + g_length) if has_global else float("nan"),
+        global_length_sigma_m=float(sig_g),
+        obs_id=order_obs,
+        residuals_m=resid,
+        excluded_tiles=small,
+        n_obs_flagged=n_flagged,
+        extra={"update_breakdown_uas": breakdown},
+    )
+
+
+def _model_rows(params, t_obs, t_ref_s, net: _Network, x, y, z, L, offset):
+    """Model and partials for every observation (tile state gathered per observation)."""
+    to = net.tile_obs
+    return model_and_partials(
+        params[net.star_obs], t_obs, t_ref_s, x[to], y[to], z[to], L[to], offset[to]
+    )
+
+
+def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: bool):
+    """Formal errors of the stars, the tiles and the global length.
+
+    The constrained covariance of the star updates is C = Z − Z A M⁻¹ Aᵀ Z (Z the inverse of
+    the factorised matrix, A the border columns); tile covariances are
+    (TᵀT)⁻¹ + H C Hᵀ with H = R⁻¹Uᵀ Ã_t, evaluated through the scalars a_iᵀ C_{s_i s_j} a_j
+    of the star pairs inside each tile.
+    """
+    n_s = net.n_s
+    ZA, M = bs["ZA"], bs["M"]
+    Minv = np.linalg.inv(M)
+    Zd, Zs = fac.selected_inverse()
+    zdiag = np.concatenate([np.diagonal(D) for D in Zd])
+    low = np.einsum("ij,jk,ik->i", ZA, Minv, ZA)
+    var_x = zdiag - low
+    sig_x = np.sqrt(np.maximum(var_x, 0.0)).reshape(n_s, 5)
+    var_g = -Minv[0, 0] if has_global else np.nan
+    cov_xg = (ZA @ Minv[:, 0]).reshape(n_s, 5) if has_global else None
+
+    # Covariance blocks of the co-observed star pairs.
+    n_u = len(net.uniq_sa)
+    Cu = np.empty((n_u, 25))
+    for kind, k, u_idx, flat in net.targets:
+        src = Zd[k] if kind == "diag" else Zs[k]
+        Cu[u_idx] = src.reshape(-1)[flat.reshape(-1)].reshape(-1, 25)
+    del Zd, Zs
+    ZA5 = ZA.reshape(n_s, 5, -1)
+    for u0 in range(0, n_u, 200_000):
+        sl = slice(u0, u0 + 200_000)
+        left = np.einsum("uim,mn->uin", ZA5[net.uniq_sa[sl]], Minv)
+        Cu[sl] -= np.einsum("uin,ujn->uij", left, ZA5[net.uniq_sb[sl]]).reshape(-1, 25)
+
+    Rinv = np.linalg.inv(lin.R)
+    var_t = np.sum(Rinv**2, axis=2)  # diag((TᵀT)⁻¹)
+    V = np.einsum("tpq,tiq->tpi", Rinv, lin.U)  # R⁻¹Uᵀ, [n_t, p, n_max]
+    n_p = len(net.pair_t)
+    for c0 in range(0, n_p, 400_000):
+        sl = slice(c0, c0 + 400_000)
+        t, i, j = net.pair_t[sl], net.pair_i[sl], net.pair_j[sl]
+        C = Cu[net.pair_uid[sl]].reshape(-1, 5, 5)
+        cij = np.einsum("ck,ckl,cl->c", lin.At[t, i], C, lin.At[t, j])
+        wgt = np.where(i == j, 1.0, 2.0) * cij
+        for p in range(n_tp):
+            var_t[:, p] += np.bincount(t, wgt * V[t, p, i] * V[t, p, j], minlength=net.n_t)
+    if has_global:
+        hg = np.einsum("tpi,ti->tp", V, lin.gt)
+        valid = net.slots < len(net.star_obs)
+        s_slot = np.where(valid, np.append(net.star_obs, 0)[net.slots], 0)
+        ac = np.einsum("tik,tik->ti", lin.At, cov_xg[s_slot]) * valid
+        cross = np.einsum("tpi,ti->tp", V, ac)
+        var_t[:, :n_tp] += 2.0 * cross * hg + hg**2 * var_g
+    sig_t = np.sqrt(np.maximum(var_t, 0.0))
+    return sig_x, sig_t, float(np.sqrt(var_g)) if has_global else float("nan")
+
+
+def _condition(fac, bs, G: np.ndarray, net: _Network, n_x: int) -> dict:
+    """Condition estimate of the constrained star system and gauge-mode Rayleigh quotients."""
+    from scipy.sparse.linalg import LinearOperator, eigsh
+
+    ZA, M, Acol = bs["ZA"], bs["M"], bs["Acol"]
+    Minv = np.linalg.inv(M)
+    n_b = Acol.shape[1]
+    # The factorised matrix is N + G_E G_Eᵀ; the border columns after the gauge hold G_E.
+    GE = Acol[:, n_b - 6 :]
+
+    def n_mul(v):
+        lt = fac.matvec_factor_t(v)
+        return _l_mul(fac, lt) - GE @ (GE.T @ v)
+
+    def c_mul(v):
+        return fac.solve(v) - ZA @ (Minv @ (ZA.T @ v))
+
+    # Jacobi scaling by the diagonal of N (from the factor: diag(L Lᵀ) − diag(G_E G_Eᵀ)).
+    dN = np.concatenate([np.sum(D**2, axis=1) for D in fac.diag])
+    dN[fac.offsets[1] :] += (
+        np.concatenate([np.sum(S**2, axis=1) for S in fac.sub]) if fac.sub else 0.0
+    )
+    dN -= np.sum(GE**2, axis=1)
+    s = 1.0 / np.sqrt(dN)
+    opN = LinearOperator((n_x, n_x), matvec=lambda v: s * n_mul(s * v), dtype=np.float64)
+    opC = LinearOperator((n_x, n_x), matvec=lambda v: c_mul(v / s) / s, dtype=np.float64)
+    lam_max = float(eigsh(opN, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
+    inv_min = float(eigsh(opC, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
+    Gs = G / s[:, None]  # in the scaled variables
+    Gs /= np.linalg.norm(Gs, axis=0)
+    rq = [float(g @ (s * n_mul(s * g))) / lam_max for g in Gs.T]
+    return {
+        "condition_number": lam_max * inv_min,
+        "lambda_max_scaled": lam_max,
+        "lambda_min_constrained_scaled": 1.0 / inv_min,
+        "gauge_rayleigh_over_lambda_max": rq,
+    }
+
+
+def _l_mul(fac: BlockTridiagonalCholesky, y: np.ndarray) -> np.ndarray:
+    """``L y`` for the block lower-bidiagonal factor."""
+    off = fac.offsets
+    out = np.empty_like(y)
+    for k in range(len(fac.diag)):
+        v = fac.diag[k] @ y[off[k] : off[k + 1]]
+        if k > 0:
+            v += fac.sub[k - 1] @ y[off[k - 1] : off[k]]
+        out[off[k] : off[k + 1]] = v
+    return out

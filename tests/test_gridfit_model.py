@@ -1,0 +1,167 @@
+"""Grid-fit observation model (SPEC 13): partials by finite differences, rotations by scipy,
+block-tridiagonal algebra against dense numpy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from fullsim.sky import MAS_RAD, unit_vector
+from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
+from gridfit.model import (
+    apply_star_update,
+    model_and_partials,
+    model_delays,
+    orthonormal_axes,
+    rotate_axes,
+    rotation_angles,
+)
+
+T_REF = 2.5 * 365.25 * 86400.0
+
+
+def random_case(n, seed=0, rot_scale=1e-6):
+    g = np.random.default_rng(seed)
+    lon = g.uniform(0, 2 * np.pi, n)
+    lat = np.arcsin(g.uniform(-0.95, 0.95, n))
+    params = np.column_stack(
+        [
+            lon,
+            lat,
+            g.normal(0, 10, n) * MAS_RAD,
+            g.normal(0, 10, n) * MAS_RAD,
+            g.uniform(0.2, 2, n) * MAS_RAD,
+        ]
+    )
+    t = g.uniform(0, 5 * 365.25 * 86400.0, n)
+    u = unit_vector(lon, lat)
+    # A baseline roughly perpendicular to the star (it is in the FoR), boresight near the star.
+    bore = u + 0.1 * g.normal(size=(n, 3))
+    x0, y0, z0 = orthonormal_axes(np.cross(bore, g.normal(size=(n, 3))), bore)
+    rot = g.normal(0, rot_scale, (n, 2))
+    L = 10.0 + g.normal(0, 1e-6, n)
+    C = g.normal(0, 3e-6, n)
+    return params, t, x0, y0, z0, rot, L, C
+
+
+@pytest.mark.parametrize("rot_scale", [1e-6, 0.05])
+def test_star_and_tile_partials_match_finite_differences(rot_scale):
+    params, t, x0, y0, z0, rot, L, C = random_case(40, seed=1, rot_scale=rot_scale)
+    x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])
+    d, A, T = model_and_partials(params, t, T_REF, x, y, z, L, C)
+    np.testing.assert_allclose(d, model_delays(params, t, T_REF, x, L, C), rtol=0, atol=1e-14)
+    # Central differences with h = 1e-6 (rad, rad/yr): truncation ~ L (h Δt)² ~ 1e-10 m/rad
+    # (the normalisation makes u curve on the scale of Δt ≤ 2.5 yr), rounding ~ 2e-15 m / h
+    # ~ 2e-9 m/rad; both far below the 1e-8 m/rad asked.
+    h = np.full(5, 1e-6)
+    for k in range(5):
+        step = np.zeros(5)
+        step[k] = h[k]
+        plus = apply_star_update(params, np.tile(step, (len(params), 1)))
+        minus = apply_star_update(params, np.tile(-step, (len(params), 1)))
+        fd = (model_delays(plus, t, T_REF, x, L, C) - model_delays(minus, t, T_REF, x, L, C)) / (
+            2 * h[k]
+        )
+        np.testing.assert_allclose(A[:, k], fd, rtol=0, atol=1e-8 * (1 + np.abs(fd).max()))
+    hr = 1e-6
+    for k in range(2):
+        e = np.zeros((len(params), 2))
+        e[:, k] = hr
+        xp = rotate_axes(x, y, z, e[:, 0], e[:, 1])[0]
+        xm = rotate_axes(x, y, z, -e[:, 0], -e[:, 1])[0]
+        fd = model_delays(params, t, T_REF, xp, L, C) - model_delays(params, t, T_REF, xm, L, C)
+        np.testing.assert_allclose(T[:, k], fd / (2 * hr), rtol=0, atol=1e-7)
+    fd_c = (
+        model_delays(params, t, T_REF, x, L, C + 1e-6)
+        - model_delays(params, t, T_REF, x, L, C - 1e-6)
+    ) / 2e-6
+    np.testing.assert_allclose(T[:, 2], fd_c, atol=1e-8)
+    fd_l = (
+        model_delays(params, t, T_REF, x, L + 1e-3, C)
+        - model_delays(params, t, T_REF, x, L - 1e-3, C)
+    ) / 2e-3
+    np.testing.assert_allclose(T[:, 3], fd_l, atol=1e-10)
+
+
+def test_rotate_axes_matches_scipy_rotation_and_angles_invert_it():
+    params, t, x0, y0, z0, rot, L, C = random_case(25, seed=2, rot_scale=0.3)
+    x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])
+    rotvec = rot[:, :1] * y0 + rot[:, 1:] * z0
+    R = Rotation.from_rotvec(rotvec)
+    np.testing.assert_allclose(x, R.apply(x0), atol=1e-15)
+    np.testing.assert_allclose(y, R.apply(y0), atol=1e-15)
+    np.testing.assert_allclose(z, R.apply(z0), atol=1e-15)
+    a, b = rotation_angles(x, x0, y0, z0)
+    np.testing.assert_allclose(a, rot[:, 0], rtol=1e-12, atol=1e-16)
+    np.testing.assert_allclose(b, rot[:, 1], rtol=1e-12, atol=1e-16)
+    # Tiny angles (the tiles' 0.1"): the round trip is exact to the rounding of unit-vector
+    # components, ~1e-16 rad absolute (2e-5 µas).
+    small = rot * 1e-6
+    xs = rotate_axes(x0, y0, z0, small[:, 0], small[:, 1])[0]
+    a, b = rotation_angles(xs, x0, y0, z0)
+    np.testing.assert_allclose(np.column_stack([a, b]), small, rtol=0, atol=5e-16)
+
+
+def test_star_update_moves_the_position_by_the_requested_sky_angle():
+    params = random_case(30, seed=3)[0]
+    g = np.random.default_rng(4)
+    delta = np.zeros_like(params)
+    delta[:, :2] = g.normal(0, 1e-6, (len(params), 2))
+    new = apply_star_update(params, delta)
+    u0 = unit_vector(params[:, 0], params[:, 1])
+    u1 = unit_vector(new[:, 0], new[:, 1])
+    # Chord = 2 sin(θ/2) ≈ θ for θ ~ 1e-6 rad; the separation equals |(δλ cos β, δβ)| up to
+    # second order (~ tan β |δ| ~ 1e-6 relative).
+    sep = np.linalg.norm(u1 - u0, axis=1)
+    np.testing.assert_allclose(sep, np.hypot(delta[:, 0], delta[:, 1]), rtol=2e-5)
+    # Proper motion and parallax updates add directly.
+    np.testing.assert_allclose(new[:, 2:], params[:, 2:] + delta[:, 2:])
+
+
+def random_block_tridiagonal(sizes, seed=0):
+    g = np.random.default_rng(seed)
+    n = sum(sizes)
+    off = np.concatenate([[0], np.cumsum(sizes)])
+    A = np.zeros((n, n))
+    for k, b in enumerate(sizes):
+        s = slice(off[k], off[k + 1])
+        X = g.normal(size=(b, b))
+        A[s, s] = X @ X.T
+        if k + 1 < len(sizes):
+            s2 = slice(off[k + 1], off[k + 2])
+            A[s2, s] = 0.3 * g.normal(size=(sizes[k + 1], b))
+            A[s, s2] = A[s2, s].T
+    A += n * np.eye(n) * 0.5
+    diag = [A[off[k] : off[k + 1], off[k] : off[k + 1]].copy() for k in range(len(sizes))]
+    sub = [A[off[k + 1] : off[k + 2], off[k] : off[k + 1]].copy() for k in range(len(sizes) - 1)]
+    return A, diag, sub
+
+
+def test_block_tridiagonal_solve_and_selected_inverse_match_dense():
+    sizes = [3, 7, 12, 5, 9]
+    A, diag, sub = random_block_tridiagonal(sizes, seed=5)
+    fac = BlockTridiagonalCholesky.factor(diag, sub)
+    b = np.random.default_rng(6).normal(size=(A.shape[0], 3))
+    np.testing.assert_allclose(fac.solve(b), np.linalg.solve(A, b), rtol=1e-12, atol=1e-14)
+    np.testing.assert_allclose(fac.solve(b[:, 0]), np.linalg.solve(A, b[:, 0]), rtol=1e-12)
+    Ainv = np.linalg.inv(A)
+    Zd, Zs = fac.selected_inverse()
+    off = fac.offsets
+    for k in range(len(sizes)):
+        np.testing.assert_allclose(
+            Zd[k], Ainv[off[k] : off[k + 1], off[k] : off[k + 1]], atol=1e-14
+        )
+    for k in range(len(sizes) - 1):
+        np.testing.assert_allclose(
+            Zs[k], Ainv[off[k + 1] : off[k + 2], off[k] : off[k + 1]], atol=1e-14
+        )
+    np.testing.assert_allclose(fac.log_det(), np.linalg.slogdet(A)[1], rtol=1e-12)
+
+
+def test_block_tridiagonal_reports_where_positive_definiteness_fails():
+    A, diag, sub = random_block_tridiagonal([4, 4, 4], seed=7)
+    diag[2][1, 1] = -1.0
+    with pytest.raises(NotPositiveDefiniteError) as exc:
+        BlockTridiagonalCholesky.factor(diag, sub)
+    assert 8 <= exc.value.index < 12
