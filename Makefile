@@ -14,7 +14,7 @@ $(STAMP): pyproject.toml constraints.txt
 	touch $(STAMP)
 
 demo: $(STAMP)
-	$(BIN)/simsim schedule --config configs/demo.toml --out runs/demo/schedule
+	$(BIN)/simsim demo --config configs/demo.toml --out runs/demo
 
 test: $(STAMP)
 	$(BIN)/python -m pytest

@@ -201,6 +201,80 @@ def gridfit(
     )
 
 
+@app.command()
+def demo(
+    config: ConfigOpt = Path("configs/demo.toml"),
+    out: OutOpt = Path("runs/demo"),
+    seed: SeedOpt = None,
+    workers: Annotated[int | None, typer.Option("--workers")] = None,
+):
+    """The end-to-end demo: schedule → fastsim → gridfit → score, plus one fullsim
+    observation's feed-forward diagnostics."""
+    from fullsim.provenance import command_line, write_json_atomic, write_text_atomic
+    from fullsim.schedule import make_schedule, write_schedule
+    from gridfit.app import run_gridfit
+    from studies.mission import run_mission
+    from studies.plots import plot_sky
+
+    cfg, seed = resolve(config, seed)
+    t0 = time.perf_counter()
+    sched_dir, fast_dir, fit_dir, ff_dir = (out / n for n in ("schedule", "fastsim", "gridfit",
+                                                              "feedforward"))  # fmt: skip
+    typer.echo(f"[1/4] schedule ({cfg.schedule.n_tiles} tiles) -> {sched_dir}")
+    sched = make_schedule(cfg, seed)
+    sched_dir.mkdir(parents=True, exist_ok=True)
+    write_schedule(sched, cfg, sched_dir, seed)
+    write_text_atomic(sched_dir / "config.toml", dump_config(cfg))
+    write_json_atomic(sched_dir / "summary.json", sched.summary)
+    plot_sky(sched_dir / "sky.png", sched.fields, sched.catalog_true, sched.obs_true)
+    typer.echo(f"[2/4] fastsim at {cfg.fastsim.step_ms:g} ms over "
+               f"{len(sched.obs_true)} observations -> {fast_dir}")  # fmt: skip
+    fast = run_mission(cfg, seed, "fast", sched_dir, fast_dir, batch=512, n_workers=workers,
+                       overwrite=True)  # fmt: skip
+    typer.echo(f"[3/4] gridfit -> {fit_dir}")
+    fit = run_gridfit(fit_dir, sched_dir, delays_path=fast_dir / "delays.parquet", config=cfg,
+                      seed=seed, progress=False)  # fmt: skip
+    first_tile = int(sched.obs_true["tile_id"].iloc[0])
+    typer.echo(f"[4/4] fullsim feed-forward diagnostics, tile {first_tile} -> {ff_dir}")
+    ff = run_mission(cfg, seed, "full", sched_dir, ff_dir, tiles=[first_tile], batch=64,
+                     diagnostics=True, overwrite=True)  # fmt: skip
+    extra = {}
+    try:
+        from studies.feedforward import feedforward_from_run
+
+        extra = feedforward_from_run(ff_dir, cfg)
+    except ImportError:
+        pass
+    wall = time.perf_counter() - t0
+    summary = {
+        "command": command_line(),
+        "seed": seed,
+        "wall_s": wall,
+        "n_observations": fast["n_observations"],
+        "fastsim_wall_s": fast["wall_s"],
+        "gridfit": {k: fit[k] for k in ("err_pos_uas", "err_lon_uas", "err_lat_uas",
+                                        "err_pm_lon_uas_per_yr", "err_pm_lat_uas_per_yr",
+                                        "err_plx_uas", "actual_over_formal_pos", "iterations",
+                                        "chi2_reduced", "wall_s")},
+        "fullsim_observations": ff["n_observations"],
+        "fullsim_obs_ms_per_s": ff["obs_ms_per_s"],
+        "feedforward": extra,
+    }  # fmt: skip
+    write_json_atomic(out / "summary.json", summary)
+    g = summary["gridfit"]
+    typer.echo(
+        f"\ncatalog error after the grid fit ({fast['n_observations']} observations, "
+        f"{cfg.fastsim.step_ms:g} ms surrogate):\n"
+        f"  positions {g['err_pos_uas']:.2f} µas (λcosβ {g['err_lon_uas']:.2f}, β "
+        f"{g['err_lat_uas']:.2f}); proper motions {g['err_pm_lon_uas_per_yr']:.2f} / "
+        f"{g['err_pm_lat_uas_per_yr']:.2f} µas/yr; parallax {g['err_plx_uas']:.2f} µas; "
+        f"actual/formal {g['actual_over_formal_pos']:.2f}\n"
+        f"plots: {sched_dir / 'sky.png'}, {fit_dir / 'errors.png'}"
+        + "".join(f", {p}" for p in extra.get("plots", []))
+        + f"\nsummary: {out / 'summary.json'}; total {wall:.0f} s"
+    )
+
+
 def runner_map(run_dir: Path, fingerprint: dict, scheduler, workers, desc: str):
     """A ``map_tasks(tasks, func)`` over the parallel, resumable runner (for calibrate)."""
     from studies.runner import TaskSpec, collect, run_tasks

@@ -260,8 +260,11 @@ def run_mission(
             "closure": [],
             "fringes": [],
         }
+        import torch
         from tqdm import tqdm
 
+        # One thread, as in the runner's workers: the kernels are batched and per-op bound.
+        torch.set_num_threads(1)
         for task in tqdm(tasks, desc=f"{fidelity}sim batches", disable=not progress):
             ids = np.asarray(task.params["obs_ids"])
             res = _simulate(
