@@ -48,16 +48,20 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter spans (a smoke run)")
     ap.add_argument("--span-s", type=float, default=None, help="integration per observation, s")
-    ap.add_argument("--batches", default="1,64,512")
+    ap.add_argument("--batches", default="1,64,512", help="fullsim batch sizes")
+    ap.add_argument("--fast-batch", type=int, default=512, help="surrogate batch size")
     ap.add_argument("--out", default="benchmarks/sim_results.json")
     args = ap.parse_args()
     torch.set_num_threads(1)
     span = args.span_s or (0.3 if args.quick else 1.0)
     base = load_config("configs/nominal.toml")
-    cfg = base.with_overrides(schedule={"n_tiles": 400, "integration_s": span})
+    # Enough tiles for the largest batch (~12.8 observations per tile).
+    n_need = max([int(b) for b in args.batches.split(",")] + [args.fast_batch])
+    cfg = base.with_overrides(schedule={"n_tiles": max(400, n_need // 10), "integration_s": span})
     sched = make_schedule(cfg)
     batches = [int(b) for b in args.batches.split(",")]
     results = {
+        "command": "python benchmarks/bench_sim.py " + " ".join(os.sys.argv[1:]),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),
@@ -91,7 +95,7 @@ def main() -> None:
         fcfg = cfg.with_overrides(
             fastsim={"step_ms": float(tau)}, schedule={"integration_s": 3.0 if args.quick else 30.0}
         )
-        rt, ra, gm = _rows(sched, 512)
+        rt, ra, gm = _rows(sched, args.fast_batch)
         simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2])
         dt, res = _time(lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm))
         rate = res.obs_ms / dt
@@ -111,7 +115,7 @@ def main() -> None:
             "nominal_steps": nominal_steps,
             "projected_nominal_wall_s": nominal_steps / (rate * cores),
         }
-        print(f"fastsim tau {tau:3d} ms, batch 512: {rate:9.0f} obs-steps/s per core; "
+        print(f"fastsim tau {tau:3d} ms, batch {len(rt)}: {rate:9.0f} obs-steps/s per core; "
               f"nominal campaign projected {nominal_steps / (rate * cores) / 60:.1f} min on "
               f"{cores} cores; {sim_ms_per_s / results['full'][best_b]['obs_ms_per_s']:.0f}x "
               "fullsim in simulated time", flush=True)  # fmt: skip
