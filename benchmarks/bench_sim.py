@@ -17,6 +17,7 @@ import argparse
 import json
 import os
 import platform
+import sys
 import time
 
 import numpy as np
@@ -61,7 +62,7 @@ def main() -> None:
     sched = make_schedule(cfg)
     batches = [int(b) for b in args.batches.split(",")]
     results = {
-        "command": "python benchmarks/bench_sim.py " + " ".join(os.sys.argv[1:]),
+        "command": "python benchmarks/bench_sim.py " + " ".join(sys.argv[1:]),
         "machine": {
             "platform": platform.platform(),
             "processor": platform.processor(),
