@@ -322,9 +322,7 @@ def run_calibration(
     points = _pool(stats)
     fit = fit_law(points)
     model = (
-        fit["A_nm"]
-        * 10.0 ** ((points["mag"] - 7.0) / fit["B"])
-        * points["tau_ms"] ** (-fit["C"])
+        fit["A_nm"] * 10.0 ** ((points["mag"] - 7.0) / fit["B"]) * points["tau_ms"] ** (-fit["C"])
     )
     points = points.assign(model_nm=model, norm_resid=fit["residuals"])
     wall = time.perf_counter() - t0

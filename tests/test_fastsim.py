@@ -107,3 +107,36 @@ def test_required_fields_cover_the_show_keys():
     for key in ("A_nm", "A_err_nm", "B", "B_err", "C", "C_err", "n_observations", "created",
                 "command"):  # fmt: skip
         assert key in REQUIRED_FIELDS
+
+
+@pytest.mark.slow
+def test_grid_fit_catalog_error_agrees_between_fidelities(tmp_path):
+    """A small rigid network (25° FoR, 200 stars, 1 s integrations) through both fidelities
+    and the grid fit: the catalog position errors agree.
+
+    Tolerance: each err_pos is an RMS over 200 stars × 2 coordinates, relative scatter
+    1/√(2·400) ≈ 3.5 % if independent; the two runs share the schedule but not the noise, and
+    the surrogate's law averages the fullsim fringe errors, so a ±35 % band is a loose
+    model-level check rather than a statistical one (~10σ); the measured ratio is printed.
+    """
+    from fullsim.schedule import write_schedule
+    from gridfit.app import run_gridfit
+    from studies.mission import run_mission
+
+    cfg = load_config(CONFIGS / "test.toml").with_overrides(
+        sky={"n_grid": 200, "n_guide": 1000},
+        schedule={"n_tiles": 500, "n_fields": 60, "for_radius_deg": 25.0, "integration_s": 1.0},
+        fastsim={"step_ms": 10.0},
+    )
+    sched = make_schedule(cfg)
+    sdir = tmp_path / "schedule"
+    write_schedule(sched, cfg, sdir, cfg.run.seed)
+    errs = {}
+    for fid in ("full", "fast"):
+        run_mission(cfg, cfg.run.seed, fid, sdir, tmp_path / fid, batch=512,
+                    scheduler="synchronous", progress=False)  # fmt: skip
+        s = run_gridfit(tmp_path / f"gf_{fid}", sdir, delays_path=tmp_path / fid /
+                        "delays.parquet", config=cfg, progress=False)  # fmt: skip
+        errs[fid] = s["err_pos_uas"]
+    print(f"\n[grid fit] err_pos fullsim {errs['full']:.3f} µas, fastsim {errs['fast']:.3f} µas")
+    assert 0.65 < errs["fast"] / errs["full"] < 1.35
