@@ -215,6 +215,7 @@ def demo(
     from gridfit.app import run_gridfit
     from studies.mission import run_mission
     from studies.plots import plot_sky
+    from studies.study import run_study
 
     cfg, seed = resolve(config, seed)
     t0 = time.perf_counter()
@@ -234,17 +235,9 @@ def demo(
     typer.echo(f"[3/4] gridfit -> {fit_dir}")
     fit = run_gridfit(fit_dir, sched_dir, delays_path=fast_dir / "delays.parquet", config=cfg,
                       seed=seed, progress=False)  # fmt: skip
-    first_tile = int(sched.obs_true["tile_id"].iloc[0])
-    typer.echo(f"[4/4] fullsim feed-forward diagnostics, tile {first_tile} -> {ff_dir}")
-    ff = run_mission(cfg, seed, "full", sched_dir, ff_dir, tiles=[first_tile], batch=64,
-                     diagnostics=True, overwrite=True)  # fmt: skip
-    extra = {}
-    try:
-        from studies.feedforward import feedforward_from_run
-
-        extra = feedforward_from_run(ff_dir, cfg)
-    except ImportError:
-        pass
+    typer.echo(f"[4/4] fullsim: feed-forward study of one observation -> {ff_dir}")
+    ff = run_study("feed-forward", cfg, ff_dir, seed=seed, schedule_dir=str(sched_dir),
+                   progress=False)  # fmt: skip
     wall = time.perf_counter() - t0
     summary = {
         "command": command_line(),
@@ -256,9 +249,7 @@ def demo(
                                         "err_pm_lon_uas_per_yr", "err_pm_lat_uas_per_yr",
                                         "err_plx_uas", "actual_over_formal_pos", "iterations",
                                         "chi2_reduced", "wall_s")},
-        "fullsim_observations": ff["n_observations"],
-        "fullsim_obs_ms_per_s": ff["obs_ms_per_s"],
-        "feedforward": extra,
+        "feedforward": {k: v for k, v in ff.items() if k != "outputs"},
     }  # fmt: skip
     write_json_atomic(out / "summary.json", summary)
     g = summary["gridfit"]
@@ -270,8 +261,45 @@ def demo(
         f"{g['err_pm_lat_uas_per_yr']:.2f} µas/yr; parallax {g['err_plx_uas']:.2f} µas; "
         f"actual/formal {g['actual_over_formal_pos']:.2f}\n"
         f"plots: {sched_dir / 'sky.png'}, {fit_dir / 'errors.png'}"
-        + "".join(f", {p}" for p in extra.get("plots", []))
+        + "".join(f", {p}" for p in ff.get("outputs", {}).values() if str(p).endswith(".png"))
         + f"\nsummary: {out / 'summary.json'}; total {wall:.0f} s"
+    )
+
+
+@app.command()
+def study(
+    name: Annotated[
+        str,
+        typer.Argument(help="uncalibrated-delay, white-light-bias, feed-forward or calibration."),
+    ],
+    config: Annotated[
+        Path | None,
+        typer.Option("--config", help="Study TOML (configs/study_*.toml; [study] = options)."),
+    ] = None,
+    out: OutOpt = Path("out/study"),
+    seed: SeedOpt = None,
+    scheduler: Annotated[
+        str | None, typer.Option("--scheduler", help="Dask scheduler address, or 'synchronous'.")
+    ] = None,
+    workers: Annotated[
+        int | None, typer.Option("--workers", help="Workers of the embedded cluster.")
+    ] = None,
+):
+    """Run a study of SPEC 15: results table (Parquet + CSV), summary.json and plots."""
+    from studies.runner import RunDirError
+    from studies.study import run_study
+
+    t0 = time.perf_counter()
+    try:
+        s = run_study(name, config, out, seed=seed, scheduler=scheduler, n_workers=workers)
+    except (ValueError, ConfigError, RunDirError) as exc:
+        fail(str(exc))
+    keys = [k for k in ("sigma0_uas", "sigma0_err_uas", "sigma_k_pm", "sigma_k_err_pm") if k in s]
+    head = ", ".join(f"{k} = {s[k]:.4g}" for k in keys)
+    typer.echo(
+        f"study {name}: {head or 'done'} in {time.perf_counter() - t0:.0f} s\n"
+        f"  written to {out}/ "
+        + ", ".join(sorted(Path(p).name for p in s.get("outputs", {}).values()))
     )
 
 

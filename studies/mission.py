@@ -297,6 +297,10 @@ def run_mission(
             config_text=config_toml,
             scheduler=scheduler,
             n_workers=n_workers,
+            # One torch/BLAS thread per task everywhere, in-process too: the kernels are
+            # batched and per-op bound, and a second thread only waits (badly so on a busy
+            # machine, where each parallel region stalls for a descheduled thread).
+            threads_per_worker=1,
             progress=progress,
             desc=f"{fidelity}sim batches",
             overwrite=overwrite,
