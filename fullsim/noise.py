@@ -25,6 +25,7 @@ earlier tiles of their end values plus the gap increments.
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 
@@ -221,9 +222,15 @@ class RandomField:
         self.mean = raw.mean()
         self.rms = np.sqrt(np.mean((raw - self.mean) ** 2))
 
-    def _raw(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
-        arg = np.multiply.outer(x, self.omega[:, 0]) + np.multiply.outer(y, self.omega[:, 1])
-        return np.cos(arg + self.phi).sum(axis=-1)
+    def _raw(self, x: np.ndarray, y: np.ndarray, chunk: int = 8192) -> np.ndarray:
+        # In chunks of points: the full [points, features] array would be ~0.5 GB.
+        x, y = np.asarray(x, np.float64).ravel(), np.asarray(y, np.float64).ravel()
+        out = np.empty(len(x))
+        for a in range(0, len(x), chunk):
+            arg = np.multiply.outer(x[a : a + chunk], self.omega[:, 0])
+            arg += np.multiply.outer(y[a : a + chunk], self.omega[:, 1])
+            out[a : a + chunk] = np.cos(arg + self.phi).sum(axis=-1)
+        return out
 
     def __call__(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """g at normalised offsets (x, y), |(x, y)| ≤ 1."""
@@ -243,6 +250,11 @@ def uncalibrated_error_m(
         return np.zeros(len(offset_az))
     if e.uncalibrated_form == "cubic":
         return e.uncalibrated_sigma_m * (offset_az**3 + offset_el**3)
-    return e.uncalibrated_sigma_m * RandomField(seed, e.uncalibrated_corr_length)(
-        offset_az, offset_el
-    )
+    g = _random_field(int(seed), float(e.uncalibrated_corr_length))
+    return e.uncalibrated_sigma_m * g(offset_az, offset_el)
+
+
+@functools.lru_cache(maxsize=4)
+def _random_field(seed: int, corr_length: float) -> RandomField:
+    """The mission's random field, built once per process (its normalisation takes seconds)."""
+    return RandomField(seed, corr_length)
