@@ -39,6 +39,7 @@ import numpy as np
 import pandas as pd
 
 from fullsim.config import Config
+from studies.mission import tile_starts
 from studies.study import (
     check_options,
     ensure_schedule,
@@ -58,19 +59,6 @@ def pick_observation(obs: pd.DataFrame, n_tiles: int) -> int:
     later = tiles[tiles >= n_tiles // 2]
     tile = int(later[0] if len(later) else tiles[-1])
     return int(obs.loc[obs["tile_id"] == tile, "obs_id"].min())
-
-
-def _tile_starts(obs: pd.DataFrame) -> np.ndarray:
-    """Every tile's start (index = tile id; tiles without targets interpolated), for the
-    ``mission`` walk mode."""
-    t = obs.groupby("tile_id")["t_tile_s"].first()
-    out = np.full(int(t.index.max()) + 1, np.nan)
-    out[t.index.to_numpy()] = t.to_numpy()
-    idx = np.arange(len(out))
-    bad = np.isnan(out)
-    if bad.any():
-        out[bad] = np.interp(idx[bad], idx[~bad], out[~bad])
-    return out
 
 
 def _fringe_curves(cfg: Config, fr: pd.DataFrame, n_co: int, mag: float, resid_m: float):
@@ -164,7 +152,7 @@ def run_feedforward(
     rows_t = obs_t.iloc[pos].reset_index(drop=True)
     rows_a = obs_a.iloc[pos].reset_index(drop=True)
     gm = mags[np.stack([rows_t["guide_a_id"].to_numpy(), rows_t["guide_b_id"].to_numpy()], 1)]
-    starts = _tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+    starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
     t_sim = time.perf_counter()
     with torch.no_grad():
         res = simulate_batch(

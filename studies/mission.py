@@ -36,7 +36,7 @@ from fullsim.provenance import (
 from fullsim.schedule import SCHEDULE_FILES
 from studies.runner import TaskSpec, collect, run_tasks
 
-__all__ = ["parse_tiles", "run_mission", "mission_task", "FIDELITIES"]
+__all__ = ["parse_tiles", "run_mission", "mission_task", "tile_starts", "FIDELITIES"]
 
 FIDELITIES = ("full", "fast")
 
@@ -87,7 +87,7 @@ def _tables(schedule_dir: str, digest: str):
 
 
 def _simulate(
-    cfg: Config, seed: int, fidelity: str, rows_t, rows_a, mags, device, diagnostics, tile_starts
+    cfg: Config, seed: int, fidelity: str, rows_t, rows_a, mags, device, diagnostics, starts
 ):
     gm = mags[np.stack([rows_t["guide_a_id"].to_numpy(), rows_t["guide_b_id"].to_numpy()], 1)]
     if fidelity == "full":
@@ -101,16 +101,16 @@ def _simulate(
             gm,
             device=device,
             diagnostics=diagnostics,
-            all_tile_starts_s=tile_starts,
+            all_tile_starts_s=starts,
         )
     from fastsim.run import simulate_batch_fast
 
     return simulate_batch_fast(
-        cfg, seed, rows_t, rows_a, gm, device=device, all_tile_starts_s=tile_starts
+        cfg, seed, rows_t, rows_a, gm, device=device, all_tile_starts_s=starts
     )
 
 
-def _tile_starts(obs_true: pd.DataFrame) -> np.ndarray:
+def tile_starts(obs_true: pd.DataFrame) -> np.ndarray:
     """Start time of every tile (index = tile id), for the mission walk mode."""
     t = obs_true.groupby("tile_id")["t_tile_s"].first()
     out = np.full(int(t.index.max()) + 1, np.nan)
@@ -133,7 +133,7 @@ def mission_task(task: TaskSpec) -> pd.DataFrame:
     ids = np.asarray(p["obs_ids"], dtype=np.int64)
     rows_t = obs_t.iloc[ids].reset_index(drop=True)
     rows_a = obs_a.iloc[ids].reset_index(drop=True)
-    starts = _tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+    starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
     with torch.no_grad():
         res = _simulate(
             cfg, int(p["seed"]), p["fidelity"], rows_t, rows_a, mags, p["device"], False, starts
@@ -253,7 +253,7 @@ def run_mission(
         # Diagnostics are for a few observations: run in-process and keep every table.
         obs_a = read_parquet(sdir / "schedule_apriori.parquet")
         mags = read_parquet(sdir / "catalog_true.parquet")["mag"].to_numpy(np.float64)
-        starts = _tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+        starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
         parts: dict[str, list[pd.DataFrame]] = {
             "delays": [],
             "readouts": [],
