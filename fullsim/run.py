@@ -526,6 +526,8 @@ def simulate_batch(
     lam = bin_wavelengths_m(ins.band_min_m, ins.band_max_m, ins.n_bins)
     xbar, width = pzt_cells_m(ins.pzt_ramp_m, n_sub)
     mats = fit_matrices(lam, xbar, width, device=dev)
+    # Tensors once, not a numpy conversion in every millisecond's expected_counts.
+    lam_t, xbar_t = T(lam), T(xbar)
     vis = T(np.asarray(ins.visibility))
     f0_sci = counts_per_cell(su.mag_sci, ins.counts_per_cell_mag7)
     f0_guide = counts_per_cell(np.asarray(guide_mag, np.float64), ins.counts_per_cell_mag7)
@@ -602,7 +604,7 @@ def simulate_batch(
             delta = d_geo - d_line[:, None, :]  # [B, S, 3] at the sub-step midpoints
             # WHITE (guides every millisecond) and WHPERT
             dg = delta[:, :, 1:].permute(0, 2, 1).reshape(2 * B, n_sub)
-            exp_g = expected_counts(dg, f0_guide_t, vis, lam, xbar, width)
+            exp_g = expected_counts(dg, f0_guide_t, vis, lam_t, xbar_t, width)
             gauge_meas, line_meas, roll_meas = metrology(
                 su, g.gauge_m, d_line, g.roll_rad, su.walk.at(t_ms * 1e-3),
                 z_gauge[:, i], z_line[:, i], z_roll[:, i],
@@ -635,7 +637,7 @@ def simulate_batch(
                 guide_err[:, rel - 1] = d_guide - d_geo[:, :, 1:].mean(1)
             active = rel <= n_ro_t * n_co_t
             act = active.to(torch.float64)
-            exp_s = expected_counts(delta[:, :, 0], f0_sci_t, vis, lam, xbar, width)
+            exp_s = expected_counts(delta[:, :, 0], f0_sci_t, vis, lam_t, xbar_t, width)
             acc_counts += exp_s * act[:, None, None]
             # Difference the two ~1 m terms before summing (picometre resolution).
             acc_diff += (line_meas[:, 0] - d_exp) * act
