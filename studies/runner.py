@@ -435,8 +435,46 @@ def _apply_thread_limits(n_threads: int) -> None:
         threadpoolctl.threadpool_limits(limits=int(n_threads))
 
 
+#: glibc mallopt parameter numbers (malloc.h) and the values of its dynamic steady state on 64-bit.
+_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
+_MMAP_THRESHOLD_MAX_BYTES = 32 << 20  # DEFAULT_MMAP_THRESHOLD_MAX
+_TRIM_THRESHOLD_BYTES = 2 * _MMAP_THRESHOLD_MAX_BYTES  # what glibc sets with it
+
+
+def _restore_malloc_thresholds() -> bool:
+    """Undo the effect of ``MALLOC_TRIM_THRESHOLD_`` on glibc's allocator in this process.
+
+    Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536`` so that freed memory goes
+    back to the OS.  Setting any glibc malloc tunable also switches off the *dynamic* mmap
+    threshold, so every array above 128 KiB is then mmap'ed and unmapped afresh and each use of
+    it page-faults its memory in again.  The simulators allocate thousands of such temporaries
+    per simulated second: measured on the 2-core VM, a 512-observation surrogate batch spent 100x
+    the page faults and 1.9x the CPU time under that variable.  Setting the thresholds to the
+    values the dynamic rule settles at (32 MiB mmap, 64 MiB trim) gives back the speed of a
+    plain process; memory above 64 MiB at the heap top is still returned to the OS.
+
+    Returns
+    -------
+    bool
+        True if the thresholds were set (the variable was present and the C library is glibc).
+    """
+    if "MALLOC_TRIM_THRESHOLD_" not in os.environ or not sys.platform.startswith("linux"):
+        return False
+    import ctypes
+
+    try:
+        libc = ctypes.CDLL("libc.so.6")
+        mallopt = libc.mallopt
+    except (OSError, AttributeError):  # musl or another C library: nothing to undo
+        return False
+    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX_BYTES) == 1
+    return bool(ok and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES) == 1)
+
+
 class ThreadLimits(WorkerPlugin):
-    """Worker plugin: give each task ``n_threads`` torch/BLAS threads.
+    """Worker plugin: give each task ``n_threads`` torch/BLAS threads, and undo the allocator
+    setting of Dask's nanny that makes large temporaries page-fault (see
+    :func:`_restore_malloc_thresholds`).
 
     Parameters
     ----------
@@ -452,6 +490,7 @@ class ThreadLimits(WorkerPlugin):
 
     def setup(self, worker: Any) -> None:
         _apply_thread_limits(self.n_threads)
+        _restore_malloc_thresholds()
 
 
 # --------------------------------------------------------------------------------------------
@@ -492,11 +531,20 @@ def open_client(
         w, t = cluster_size(n_workers, threads_per_worker, n_tasks=n_tasks)
         env = dict(dask.config.get("distributed.nanny.pre-spawn-environ"))
         env.update({var: t for var in THREAD_ENV_VARS})
+        # Not exported at all for our own workers: glibc then keeps its dynamic thresholds
+        # (the plugin also resets them, for clusters started by others).
+        env.pop("MALLOC_TRIM_THRESHOLD_", None)
         # The nanny exports the pre-spawn variables into this process before spawning workers;
         # put the driver's own values back afterwards.
         saved = {var: os.environ.get(var) for var in env}
         try:
-            with dask.config.set({"distributed.nanny.pre-spawn-environ": env}):
+            # The statistical profiler samples every thread's stack every 10 ms under the GIL;
+            # nothing reads those profiles here (the dashboard is off).
+            settings = {
+                "distributed.nanny.pre-spawn-environ": env,
+                "distributed.worker.profile.enabled": False,
+            }
+            with dask.config.set(settings):
                 cluster = LocalCluster(
                     n_workers=w,
                     threads_per_worker=1,

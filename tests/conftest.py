@@ -1,7 +1,14 @@
-"""Shared fixtures: headless plotting, a seeded test-scale schedule, and the gpu marker."""
+"""Shared fixtures: headless plotting, a seeded test-scale schedule, the gpu marker, and an
+external Dask scheduler with one worker started as separate processes on localhost."""
 
 from __future__ import annotations
 
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import matplotlib
@@ -11,6 +18,8 @@ matplotlib.use("Agg")
 
 ROOT = Path(__file__).resolve().parent.parent
 CONFIGS = ROOT / "configs"
+TESTS_DIR = ROOT / "tests"
+VENV_BIN = Path(sys.executable).parent
 
 
 def pytest_configure(config):
@@ -50,3 +59,62 @@ def test_schedule(test_config):
     from fullsim.schedule import make_schedule
 
     return make_schedule(test_config)
+
+
+def _stop(proc: subprocess.Popen) -> None:
+    if proc.poll() is None:
+        os.killpg(proc.pid, signal.SIGTERM)
+        try:
+            proc.wait(timeout=15)
+        except subprocess.TimeoutExpired:
+            os.killpg(proc.pid, signal.SIGKILL)
+            proc.wait(timeout=15)
+
+
+@pytest.fixture(scope="module")
+def external_scheduler(tmp_path_factory):
+    """The address of a Dask scheduler and one 1-thread worker, started with the ``dask`` CLI
+    as separate processes bound to 127.0.0.1 (module scope: each test module gets fresh ones).
+
+    The worker imports the project from this checkout and the runner's test task functions
+    (tests/runner_tasks.py) by name, so both directories go on its PYTHONPATH.
+    """
+    d = tmp_path_factory.mktemp("dask")
+    sched_file = d / "scheduler.json"
+    dask_cli = str(VENV_BIN / "dask")
+    env = dict(os.environ)
+    env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), str(ROOT)])
+    common = dict(env=env, cwd=d, start_new_session=True, stdout=subprocess.DEVNULL)
+    procs = []
+    try:
+        with open(d / "scheduler.log", "wb") as log:
+            procs.append(
+                subprocess.Popen(
+                    [dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0"]
+                    + ["--scheduler-file", str(sched_file), "--no-dashboard"],
+                    stderr=log,
+                    **common,
+                )
+            )
+        deadline = time.monotonic() + 60.0
+        while not sched_file.exists() and time.monotonic() < deadline:
+            assert procs[0].poll() is None, (d / "scheduler.log").read_text()
+            time.sleep(0.05)
+        with open(d / "worker.log", "wb") as log:
+            procs.append(
+                subprocess.Popen(
+                    [dask_cli, "worker", "--scheduler-file", str(sched_file), "--host"]
+                    + ["127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard"],
+                    stderr=log,
+                    **common,
+                )
+            )
+        from distributed import Client
+
+        address = json.loads(sched_file.read_text())["address"]
+        with Client(address, set_as_default=False) as client:
+            client.wait_for_workers(1, timeout=60)
+        yield address
+    finally:
+        for proc in reversed(procs):
+            _stop(proc)

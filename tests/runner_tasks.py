@@ -57,6 +57,41 @@ def fails_at(task: TaskSpec) -> pd.DataFrame:
     return seeded_table(task)
 
 
+#: Size and count of the temporaries :func:`page_fault_report` allocates (4 MiB: far above
+#: glibc's static 128 KiB mmap threshold, below its dynamic 32 MiB ceiling).
+ALLOC_BYTES = 4 << 20
+N_ALLOCS = 50
+
+
+def page_faults_per_allocation() -> float:
+    """Minor page faults per allocate-touch-free cycle of a 4 MiB array in this thread.
+
+    With glibc's dynamic mmap threshold the first freed block raises the threshold and later
+    cycles reuse heap memory (~0 faults); with the threshold frozen (any ``MALLOC_*`` tunable
+    set) every cycle maps fresh pages and faults each one in (~ALLOC_BYTES / 4096).
+    """
+    import resource
+
+    who = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+    n = ALLOC_BYTES // 8
+    np.ones(n)  # the first cycle may fault whatever the setting
+    before = resource.getrusage(who).ru_minflt
+    for _ in range(N_ALLOCS):
+        np.ones(n)
+    return (resource.getrusage(who).ru_minflt - before) / N_ALLOCS
+
+
+def page_fault_report(task: TaskSpec) -> pd.DataFrame:
+    """Page faults per 4 MiB temporary on a worker, with the allocator variable it started with."""
+    return pd.DataFrame(
+        {
+            "task_id": [task.task_id],
+            "faults_per_alloc": [page_faults_per_allocation()],
+            "malloc_trim_threshold": [os.environ.get("MALLOC_TRIM_THRESHOLD_", "")],
+        }
+    )
+
+
 def thread_report(task: TaskSpec) -> pd.DataFrame:
     """The thread settings a task sees on its worker."""
     import torch

@@ -51,7 +51,6 @@ from studies.runner import (  # noqa: E402
 N_TASKS = 6
 SEED = 11
 FP = {"seed": SEED, "code": "test"}
-VENV_BIN = Path(sys.executable).parent
 
 
 def _env() -> dict[str, str]:
@@ -436,6 +435,48 @@ def test_run_tasks_cluster_sets_threads_per_worker(tmp_path):
     assert os.environ.get("OMP_NUM_THREADS") == omp_before
 
 
+def _control_faults(trim_threshold: str | None) -> float:
+    """Faults per 4 MiB temporary in a plain subprocess, with or without Dask's variable."""
+    env = _env()
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    if trim_threshold is not None:
+        env["MALLOC_TRIM_THRESHOLD_"] = trim_threshold
+    code = "import runner_tasks as rt; print(rt.page_faults_per_allocation())"
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    return float(out.stdout.strip())
+
+
+@pytest.fixture(scope="module")
+def fault_scale() -> float:
+    """The page faults one 4 MiB temporary costs when glibc's mmap threshold is frozen (~1 per
+    4 KiB page; the assertions below allow a tenth of it).
+
+    Measured, not assumed: a subprocess started the way Dask's nanny starts workers must show
+    the cost, and one without the variable must not; otherwise this platform (another libc,
+    huge pages) cannot tell the two apart and the allocator tests are skipped.
+    """
+    frozen = _control_faults("65536")
+    dynamic = _control_faults(None)
+    pages = rt.ALLOC_BYTES / 4096
+    # Fault-around and huge pages make one fault cover several pages, hence the wide bands.
+    if not (frozen > 0.25 * pages and dynamic < 0.05 * frozen):
+        pytest.skip(f"page faults do not show the mmap threshold here ({frozen}, {dynamic})")
+    return frozen
+
+
+def test_embedded_workers_do_not_page_fault_on_large_temporaries(tmp_path, fault_scale):
+    _run(
+        tmp_path / "faults", [TaskSpec(i, "test.faults") for i in range(2)], rt.page_fault_report,
+        scheduler=None,
+    )  # fmt: skip
+    report = collect(tmp_path / "faults")
+    # Our own workers are started without the variable at all.
+    assert (report["malloc_trim_threshold"] == "").all()
+    assert (report["faults_per_alloc"] < 0.1 * fault_scale).all(), report
+
+
 def test_oversubscribed_cluster_is_refused(tmp_path, reference):
     cores = usable_cores()
     with pytest.raises(ValueError, match="exceeds"):
@@ -448,59 +489,9 @@ def test_oversubscribed_cluster_is_refused(tmp_path, reference):
         )
 
 
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=15)
-
-
-@pytest.fixture(scope="module")
-def external_scheduler(tmp_path_factory):
-    """A Dask scheduler and one worker started as separate processes on localhost."""
-    d = tmp_path_factory.mktemp("dask")
-    sched_file = d / "scheduler.json"
-    dask_cli = str(VENV_BIN / "dask")
-    common = dict(env=_env(), cwd=d, start_new_session=True, stdout=subprocess.DEVNULL)
-    procs = []
-    try:
-        with open(d / "scheduler.log", "wb") as log:
-            procs.append(
-                subprocess.Popen(
-                    [dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0"]
-                    + ["--scheduler-file", str(sched_file), "--no-dashboard"],
-                    stderr=log,
-                    **common,
-                )
-            )
-        deadline = time.monotonic() + 60.0
-        while not sched_file.exists() and time.monotonic() < deadline:
-            assert procs[0].poll() is None, (d / "scheduler.log").read_text()
-            time.sleep(0.05)
-        with open(d / "worker.log", "wb") as log:
-            procs.append(
-                subprocess.Popen(
-                    [dask_cli, "worker", "--scheduler-file", str(sched_file), "--host"]
-                    + ["127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard"],
-                    stderr=log,
-                    **common,
-                )
-            )
-        from distributed import Client
-
-        address = json.loads(sched_file.read_text())["address"]
-        with Client(address, set_as_default=False) as client:
-            client.wait_for_workers(1, timeout=60)
-        yield address
-    finally:
-        for proc in reversed(procs):
-            _stop(proc)
-
-
-def test_external_scheduler_gives_the_same_result(tmp_path, reference, external_scheduler):
+def test_external_scheduler_gives_the_same_result(
+    tmp_path, reference, external_scheduler, fault_scale
+):
     assert external_scheduler.startswith("tcp://127.0.0.1:")
     result = _run(tmp_path / "run", reference["tasks"], scheduler=external_scheduler)
     assert (result.n_run, result.n_workers, result.threads_per_worker) == (N_TASKS, 1, 1)
@@ -513,6 +504,15 @@ def test_external_scheduler_gives_the_same_result(tmp_path, reference, external_
     )
     assert threads.n_run == 1
     assert collect(tmp_path / "threads")["torch_threads"].tolist() == [1]
+    # `dask worker` starts its worker with MALLOC_TRIM_THRESHOLD_; the plugin undoes its cost.
+    faults = _run(
+        tmp_path / "faults", [TaskSpec(0, "test.faults")], rt.page_fault_report,
+        scheduler=external_scheduler,
+    )  # fmt: skip
+    assert faults.n_run == 1
+    report = collect(tmp_path / "faults")
+    assert report["malloc_trim_threshold"].tolist() == ["65536"]
+    assert report["faults_per_alloc"].iloc[0] < 0.1 * fault_scale, report
 
 
 def test_progress_bar_counts_skipped_and_run_tasks(tmp_path, reference, capsys):

@@ -19,10 +19,6 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import signal
-import subprocess
-import sys
 import time
 from pathlib import Path
 
@@ -38,7 +34,6 @@ from studies.uncalibrated import add_uncalibrated, catalog_law, fit_catalog_law
 
 ROOT = Path(__file__).resolve().parent.parent
 TEST_STUDY = ROOT / "configs" / "study_uncalibrated_test.toml"
-VENV_BIN = Path(sys.executable).parent
 SIGMA_DIRECT_M = 15e-9
 
 
@@ -246,60 +241,6 @@ SMALL_SWEEP = {
     "batch": 512,
     "check": {"enabled": False},
 }
-
-
-def _stop(proc: subprocess.Popen) -> None:
-    if proc.poll() is None:
-        os.killpg(proc.pid, signal.SIGTERM)
-        try:
-            proc.wait(timeout=15)
-        except subprocess.TimeoutExpired:
-            os.killpg(proc.pid, signal.SIGKILL)
-            proc.wait(timeout=15)
-
-
-@pytest.fixture(scope="module")
-def external_scheduler(tmp_path_factory):
-    """A Dask scheduler and one worker started as separate processes on localhost."""
-    d = tmp_path_factory.mktemp("dask")
-    sched_file = d / "scheduler.json"
-    dask_cli = str(VENV_BIN / "dask")
-    env = dict(os.environ)
-    env["PYTHONPATH"] = str(ROOT)
-    common = dict(env=env, cwd=d, start_new_session=True, stdout=subprocess.DEVNULL)
-    procs = []
-    try:
-        with open(d / "scheduler.log", "wb") as log:
-            procs.append(
-                subprocess.Popen(
-                    [dask_cli, "scheduler", "--host", "127.0.0.1", "--port", "0"]
-                    + ["--scheduler-file", str(sched_file), "--no-dashboard"],
-                    stderr=log,
-                    **common,
-                )
-            )
-        deadline = time.monotonic() + 60.0
-        while not sched_file.exists() and time.monotonic() < deadline:
-            assert procs[0].poll() is None, (d / "scheduler.log").read_text()
-            time.sleep(0.05)
-        with open(d / "worker.log", "wb") as log:
-            procs.append(
-                subprocess.Popen(
-                    [dask_cli, "worker", "--scheduler-file", str(sched_file), "--host"]
-                    + ["127.0.0.1", "--nthreads", "1", "--nworkers", "1", "--no-dashboard"],
-                    stderr=log,
-                    **common,
-                )
-            )
-        from distributed import Client
-
-        address = json.loads(sched_file.read_text())["address"]
-        with Client(address, set_as_default=False) as client:
-            client.wait_for_workers(1, timeout=60)
-        yield address
-    finally:
-        for proc in reversed(procs):
-            _stop(proc)
 
 
 def _comparable(out: Path) -> pd.DataFrame:
