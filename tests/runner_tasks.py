@@ -57,14 +57,16 @@ def fails_at(task: TaskSpec) -> pd.DataFrame:
     return seeded_table(task)
 
 
-#: Size and count of the temporaries :func:`page_fault_report` allocates (4 MiB: far above
-#: glibc's static 128 KiB mmap threshold, below its dynamic 32 MiB ceiling).
-ALLOC_BYTES = 4 << 20
+#: Size and count of the temporaries :func:`page_fault_report` allocates: far above glibc's
+#: static 128 KiB mmap threshold, below its dynamic 32 MiB ceiling, and below the 4 MiB from
+#: which numpy asks for transparent huge pages (a huge page would turn 512 faults into one,
+#: depending on where the mapping happens to be aligned).
+ALLOC_BYTES = 2 << 20
 N_ALLOCS = 50
 
 
 def page_faults_per_allocation() -> float:
-    """Minor page faults per allocate-touch-free cycle of a 4 MiB array in this thread.
+    """Minor page faults per allocate-touch-free cycle of a 2 MiB array in this thread.
 
     With glibc's dynamic mmap threshold the first freed block raises the threshold and later
     cycles reuse heap memory (~0 faults); with the threshold frozen (any ``MALLOC_*`` tunable
@@ -82,7 +84,7 @@ def page_faults_per_allocation() -> float:
 
 
 def page_fault_report(task: TaskSpec) -> pd.DataFrame:
-    """Page faults per 4 MiB temporary on a worker, with the allocator variable it started with."""
+    """Page faults per 2 MiB temporary on a worker, with the allocator variable it started with."""
     return pd.DataFrame(
         {
             "task_id": [task.task_id],

@@ -436,7 +436,7 @@ def test_run_tasks_cluster_sets_threads_per_worker(tmp_path):
 
 
 def _control_faults(trim_threshold: str | None) -> float:
-    """Faults per 4 MiB temporary in a plain subprocess, with or without Dask's variable."""
+    """Faults per 2 MiB temporary in a plain subprocess, with or without Dask's variable."""
     env = _env()
     env.pop("MALLOC_TRIM_THRESHOLD_", None)
     if trim_threshold is not None:
@@ -450,7 +450,7 @@ def _control_faults(trim_threshold: str | None) -> float:
 
 @pytest.fixture(scope="module")
 def fault_scale() -> float:
-    """The page faults one 4 MiB temporary costs when glibc's mmap threshold is frozen (~1 per
+    """The page faults one 2 MiB temporary costs when glibc's mmap threshold is frozen (~1 per
     4 KiB page; the assertions below allow a tenth of it).
 
     Measured, not assumed: a subprocess started the way Dask's nanny starts workers must show
