@@ -51,9 +51,9 @@ Choices where SPEC leaves room (also for docs/model.md):
   once); the fits of each form are under ``fits``.
 - Check scale (configs/study_uncalibrated.toml): a widened field of regard (30°), 200 grid
   stars and 300 tiles (about 4000 observations of 30 s, median 19 per star), a rigid network
-  that the full simulator runs in 40-60 minutes on two cores (measured: 33 000
-  observation-ms/s with two workers on a busy machine); configs/study_uncalibrated_quick.toml
-  uses 10 s integrations on the same network (20 minutes).
+  that the full simulator runs in 35 minutes on two idle cores (measured 2026-12-13: 2066 s,
+  58 000 observation-ms/s over two workers, docs/results/uncalibrated_delay_nominal);
+  configs/study_uncalibrated_quick.toml uses 10 s integrations on the same network.
 
 Resuming: the simulator runs and the grid fits are runner tasks fingerprinted with the code
 version (git commit), so a rerun resumes only with the same code; after a commit the earlier
