@@ -448,8 +448,9 @@ def _restore_malloc_thresholds() -> bool:
     back to the OS.  Setting any glibc malloc tunable also switches off the *dynamic* mmap
     threshold, so every array above 128 KiB is then mmap'ed and unmapped afresh and each use of
     it page-faults its memory in again.  The simulators allocate thousands of such temporaries
-    per simulated second: measured on the 2-core VM, a 512-observation surrogate batch spent 100x
-    the page faults and 1.9x the CPU time under that variable.  Setting the thresholds to the
+    per simulated second: measured on the 2-core VM, a 512-observation surrogate batch took
+    140x the page faults and 1.45x the time under that variable in one process, and two workers
+    together ran at half speed (benchmarks/README.md).  Setting the thresholds to the
     values the dynamic rule settles at (32 MiB mmap, 64 MiB trim) gives back the speed of a
     plain process; memory above 64 MiB at the heap top is still returned to the OS.
 

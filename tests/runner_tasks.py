@@ -69,8 +69,9 @@ def page_faults_per_allocation() -> float:
     """Minor page faults per allocate-touch-free cycle of a 2 MiB array in this thread.
 
     With glibc's dynamic mmap threshold the first freed block raises the threshold and later
-    cycles reuse heap memory (~0 faults); with the threshold frozen (any ``MALLOC_*`` tunable
-    set) every cycle maps fresh pages and faults each one in (~ALLOC_BYTES / 4096).
+    cycles reuse heap memory (~10 faults measured); with the threshold frozen (any
+    ``MALLOC_*`` tunable set) every cycle maps fresh pages and faults each one in
+    (~ALLOC_BYTES / 4096).
     """
     import resource
 
