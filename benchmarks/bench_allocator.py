@@ -28,7 +28,7 @@ import sys
 
 CHILD = r"""
 import json, resource, sys, time
-import numpy as np, torch
+import torch
 args = json.loads(sys.argv[1])
 if args["fix"]:
     from studies.runner import _restore_malloc_thresholds
@@ -36,6 +36,8 @@ if args["fix"]:
 from fastsim.run import simulate_batch_fast
 from fullsim.config import load_config
 from fullsim.schedule import make_schedule
+sys.path.insert(0, "benchmarks")
+from bench_sim import _rows
 torch.set_num_threads(1)
 base = load_config("configs/nominal.toml")
 cfg = base.with_overrides(
@@ -43,10 +45,7 @@ cfg = base.with_overrides(
     fastsim={"step_ms": 10.0},
 )
 s = make_schedule(cfg)
-n = args["batch"]
-rt = s.obs_true.iloc[:n].reset_index(drop=True)
-ra = s.obs_apriori.iloc[:n].reset_index(drop=True)
-gm = s.catalog_true["mag"].to_numpy()[np.stack([rt.guide_a_id, rt.guide_b_id], 1)]
+rt, ra, gm = _rows(s, args["batch"])
 simulate_batch_fast(cfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2])
 best = None
 for _ in range(args["repeat"]):
