@@ -30,7 +30,12 @@ from PIL import Image
 from fullsim.config import load_config
 from studies import study_plots
 from studies.study import STUDIES, load_study_config, parse_option, run_study
-from studies.uncalibrated import add_uncalibrated, catalog_law, fit_catalog_law
+from studies.uncalibrated import (
+    add_uncalibrated,
+    catalog_law,
+    fit_catalog_law,
+    tile_fit_residuals,
+)
 
 ROOT = Path(__file__).resolve().parent.parent
 TEST_STUDY = ROOT / "configs" / "study_uncalibrated_test.toml"
@@ -139,6 +144,46 @@ def test_catalog_law_fit_recovers_planted_parameters():
     assert np.all(np.abs(pulls.mean(axis=0)) < 5.0 / math.sqrt(300))
 
 
+def _planted_tiles(n_tiles: int, per_tile: int, seed: int = 3):
+    """Star directions within 7.5° of each tile's boresight, a planted C and δB per tile."""
+    rng = np.random.default_rng(seed)
+    tile = np.repeat(np.arange(n_tiles) * 7 + 2, per_tile)  # ids not 0..n-1, unsorted below
+    bore = rng.standard_normal((n_tiles, 3))
+    bore /= np.linalg.norm(bore, axis=1, keepdims=True)
+    s_dir = bore[np.repeat(np.arange(n_tiles), per_tile)] + 0.13 * rng.standard_normal(
+        (n_tiles * per_tile, 3)
+    )
+    s_dir /= np.linalg.norm(s_dir, axis=1, keepdims=True)
+    c = rng.normal(0.0, 1e-6, n_tiles)[np.repeat(np.arange(n_tiles), per_tile)]
+    db = rng.normal(0.0, 1e-7, (n_tiles, 3))[np.repeat(np.arange(n_tiles), per_tile)]
+    order = rng.permutation(len(tile))
+    return tile[order], s_dir[order], (c + (db * s_dir).sum(1))[order], rng
+
+
+def test_tile_fit_removes_planted_tile_terms_exactly():
+    tile, s_dir, planted, _ = _planted_tiles(40, 9)
+    sigma = np.full(len(tile), 3e-10)
+    resid, used, dof = tile_fit_residuals(planted, sigma, tile, s_dir)
+    assert used.all() and dof == len(tile) - 4 * 40
+    # µm-level tile terms leave float64 rounding only (the tile fits are well conditioned
+    # enough at 7.5°: residuals < 1e-15 m against 1e-6 m terms).
+    assert np.abs(resid).max() < 1e-15
+
+
+def test_tile_fit_chi2_of_white_noise_is_one():
+    """Planted tile terms plus white noise of known σ: χ²/dof = 1 within 4 SE, √(2/dof)."""
+    tile, s_dir, planted, rng = _planted_tiles(600, 13)
+    sigma = rng.uniform(2e-10, 6e-10, len(tile))
+    err = planted + sigma * rng.standard_normal(len(tile))
+    resid, used, dof = tile_fit_residuals(err, sigma, tile, s_dir)
+    chi2 = np.sum((resid[used] / sigma[used]) ** 2) / dof
+    assert abs(chi2 - 1.0) < 4.0 * math.sqrt(2.0 / dof), chi2
+    # A tile of four observations has no residual freedom: left out, NaN.
+    tile4, s4, p4, _ = _planted_tiles(2, 4)
+    r4, used4, dof4 = tile_fit_residuals(p4, np.full(8, 1e-10), tile4, s4)
+    assert not used4.any() and dof4 == 0 and np.isnan(r4).all()
+
+
 def test_fit_needs_two_sigma_values():
     with pytest.raises(ValueError, match="two or more"):
         fit_catalog_law([1.5, 1.5], [3.0, 3.1], [0.1, 0.1])
@@ -197,6 +242,13 @@ def test_sweep_writes_every_output_and_a_finite_fit(sweep, study_config):
         (fid, f, s_) for fid in ("full", "fast") for f in options["forms"] for s_ in (0.0, 1.5)
     }
     assert np.isfinite(table["err_pos_uas"]).all() and (table["err_pos_uas"] > 0).all()
+    # Delay noise after the tile terms: of the order of the formal errors at σ_u = 0.  Not for
+    # the surrogate's check rows: 20 ms at τ = 10 ms is two steps per observation, so each
+    # formal error is a scatter of one degree of freedom and (error/σ)² has no finite mean.
+    zero = table[(table["sigma_u_nm"] == 0.0)]
+    zero = zero[(zero["scale"] == "main") | (zero["fidelity"] == "full")]
+    assert len(zero) == 4
+    assert zero["delay_err_tile_chi2_reduced"].between(0.5, 2.0).all(), zero
     # The added error is what was asked: RMS of the cubic form over the FoR offsets, and unit
     # RMS of the random field times σ_u over the observed offsets (within the sampling).
     rnd = main[(main["form"] == "random") & (main["sigma_u_nm"] > 0)]
