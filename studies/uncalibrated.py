@@ -51,8 +51,9 @@ Choices where SPEC leaves room (also for docs/model.md):
   once); the fits of each form are under ``fits``.
 - Check scale (configs/study_uncalibrated.toml): a widened field of regard (30°), 200 grid
   stars and 300 tiles (about 4000 observations of 30 s, median 19 per star), a rigid network
-  that the full simulator runs in 35 minutes on two idle cores (measured 2026-12-13: 2066 s,
-  58 000 observation-ms/s over two workers, docs/results/uncalibrated_delay_nominal);
+  that the full simulator runs in 14 minutes on two idle cores at the config's batch of 512
+  (measured 2026-12-13: 852 s, 140 000 observation-ms/s over two workers; 2066 s at batch 64,
+  with bit-identical delays; docs/results/uncalibrated_delay_nominal);
   configs/study_uncalibrated_quick.toml uses 10 s integrations on the same network.
 
 Resuming: the simulator runs and the grid fits are runner tasks fingerprinted with the code
