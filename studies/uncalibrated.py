@@ -212,8 +212,8 @@ def tile_fit_residuals(
     err = np.asarray(err_m, np.float64)
     a = np.column_stack([np.ones(len(err)), np.asarray(s_true, np.float64)])  # [N, 4]
     w = 1.0 / np.asarray(sigma_m, np.float64) ** 2
-    _, inv = np.unique(np.asarray(tile_id), return_inverse=True)
-    n_tiles = int(inv.max()) + 1 if len(inv) else 0
+    tiles, inv = np.unique(np.asarray(tile_id), return_inverse=True)
+    n_tiles = len(tiles)
     normal = np.zeros((n_tiles, 4, 4))
     np.add.at(normal, inv, w[:, None, None] * a[:, :, None] * a[:, None, :])
     rhs = np.zeros((n_tiles, 4))
