@@ -34,8 +34,8 @@ if args["fix"]:
     from studies.runner import _restore_malloc_thresholds
     assert _restore_malloc_thresholds()
 from fastsim.run import simulate_batch_fast
-from fullsim.config import load_config
-from fullsim.schedule import make_schedule
+from fullsim.mission.config import load_config
+from fullsim.mission.schedule import make_schedule
 sys.path.insert(0, "benchmarks")
 from bench_sim import _rows
 torch.set_num_threads(1)

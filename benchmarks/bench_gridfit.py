@@ -67,8 +67,8 @@ def _child(mode: str, args: argparse.Namespace) -> dict:
 
 
 def _load(out: Path, seed: int):
-    from fullsim.provenance import read_parquet
-    from fullsim.schedule import read_schedule
+    from fullsim.mission.io import read_parquet
+    from fullsim.mission.schedule import read_schedule
     from gridfit.synthetic import synthetic_delays
 
     sched = read_schedule(out / "schedule")
@@ -106,8 +106,8 @@ def run_gridfit_child(args) -> dict:
 
 
 def direct_child(args) -> dict:
-    from fullsim.provenance import write_parquet
-    from fullsim.sky import catalog_params
+    from fullsim.mission.io import write_parquet
+    from fullsim.mission.sky import catalog_params
     from gridfit.solver import solve
 
     sched, t_ref, delays = _load(Path(args.out), args.seed)
@@ -132,7 +132,7 @@ def linear_system(delays, catalog, schedule, t_ref):
     and the six gauge rows, as the solver linearises the first iteration."""
     from scipy.sparse import coo_matrix
 
-    from fullsim.sky import catalog_params
+    from fullsim.mission.sky import catalog_params
     from gridfit.model import model_and_partials, orthonormal_axes
     from gridfit.solver import gauge_modes
 
@@ -167,7 +167,7 @@ def lsmr_child(args) -> dict:
     from scipy.sparse import csr_matrix, diags, vstack
     from scipy.sparse.linalg import lsmr
 
-    from fullsim.sky import UAS_RAD
+    from fullsim.mission.sky import UAS_RAD
     from gridfit._threads import blas_threads
 
     sched, t_ref, delays = _load(Path(args.out), args.seed)
@@ -273,9 +273,9 @@ def main() -> None:
         (out / f"{args.child}.json").write_text(json.dumps(res, indent=2))
         return
 
-    from fullsim.config import dump_config, load_config
-    from fullsim.provenance import write_text_atomic
-    from fullsim.schedule import make_schedule, write_schedule
+    from fullsim.mission.config import dump_config, load_config
+    from fullsim.mission.io import write_text_atomic
+    from fullsim.mission.schedule import make_schedule, write_schedule
 
     out.mkdir(parents=True, exist_ok=True)
     info = {"machine": machine(), "config": args.config, "seed": args.seed,

@@ -24,9 +24,9 @@ import numpy as np
 import torch
 
 from fastsim.run import simulate_batch_fast
-from fullsim.config import load_config
+from fullsim.mission.config import load_config
+from fullsim.mission.schedule import make_schedule
 from fullsim.run import simulate_batch
-from fullsim.schedule import make_schedule
 
 
 def _rows(sched, n):

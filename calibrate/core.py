@@ -41,7 +41,7 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
 
-from fullsim.config import Config, config_from_dict, dump_config
+from fullsim.mission.config import Config, config_from_dict, dump_config
 
 __all__ = [
     "calibration_config",
@@ -156,7 +156,7 @@ def calibration_task(task) -> pd.DataFrame:
 @functools.lru_cache(maxsize=2)
 def _schedule_for(config_json: str, seed: int):
     """The calibration schedule of a worker process, made once per configuration."""
-    from fullsim.schedule import make_schedule
+    from fullsim.mission.schedule import make_schedule
 
     s = make_schedule(config_from_dict(json.loads(config_json)), seed)
     return s.obs_true, s.obs_apriori, s.catalog_true["mag"].to_numpy()
@@ -278,8 +278,8 @@ def run_calibration(
     dict
         The calibration record written to ``out_path``.
     """
-    from fullsim.provenance import write_json_atomic
-    from fullsim.schedule import make_schedule
+    from fullsim.mission.io import write_json_atomic
+    from fullsim.mission.schedule import make_schedule
 
     mags = [float(m) for m in magnitudes]
     if len(mags) < 2 or min(mags) < 0 or max(mags) > 25:

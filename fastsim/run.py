@@ -2,7 +2,7 @@
 
 In: as :func:`fullsim.run.simulate_batch` (configuration, seed, true and a-priori schedule
 rows, guide magnitudes) plus the white-light law (:mod:`fastsim.law`).  Out: the same
-:class:`fullsim.run.BatchResult` with rows in the same delay-file schema.
+:class:`fullsim.batch.BatchResult` with rows in the same delay-file schema.
 
 Everything but the white-light process is fullsim's code, called unchanged: the batch set-up,
 GEN (one sub-step per step, every quantity a τ average), the metrology errors (white errors
@@ -23,11 +23,11 @@ import pandas as pd
 import torch
 
 from fastsim.law import WhiteLightLaw, load_law
-from fullsim.config import Config
-from fullsim.dp import regularised_delay
+from fullsim.batch import BatchResult, delay_table, prepare_batch
+from fullsim.dp import Processing, regularised_delay
 from fullsim.gen import gen_step
-from fullsim.noise import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS
-from fullsim.run import BatchResult, Processing, delay_table, metrology, prepare_batch
+from fullsim.mission.config import Config
+from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS, metrology
 
 __all__ = ["simulate_batch_fast", "fast_steps"]
 

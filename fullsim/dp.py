@@ -1,7 +1,7 @@
 """Step 5, DP (SPEC 6, 10): feed-forward predictor, delay-line emulation and regularisation.
 
 The structure, baseline and attitude kernels of DP steps 1-4 are in :mod:`fullsim.structure`;
-this module holds what runs around them each millisecond:
+this module holds what runs around them each step (both fidelities use it unchanged):
 
 - :class:`Predictor` — the linear window predictor of SPEC 6 for any number of channels: every
   W ms the means of the last two complete windows (centres t₁ < t₂) are extrapolated linearly
@@ -11,6 +11,8 @@ this module holds what runs around them each millisecond:
   the lock; d_bias fixed at the first fed-forward millisecond).
 - :func:`regularised_delay` — d_reg = ⟨d_line,meas⟩ + δd + B_reg·S_cat − ⟨d_expected⟩.
 - :func:`average_readouts` — the reported delay and its formal error over the good readouts.
+- :class:`Processing` — DP steps 1–4 each step with their state: structure, baselines,
+  attitude and the expected science delay (kernels in :mod:`fullsim.structure`).
 
 In: per-millisecond tensors ``[B, C]``.  Out: predictions, settings and delays ``[B, C]``.
 Times are milliseconds from the start of the simulated span (small numbers keep precision).
@@ -18,10 +20,21 @@ Times are milliseconds from the start of the simulated span (small numbers keep 
 
 from __future__ import annotations
 
+from typing import TYPE_CHECKING
+
 import torch
 from torch import Tensor
 
-__all__ = ["Predictor", "DelayLines", "regularised_delay", "average_readouts"]
+from fullsim.structure import AttitudeSolver, StructureSolver, baselines, expected_delay
+
+if TYPE_CHECKING:  # annotations only: fullsim.batch imports this module
+    from fullsim.batch import BatchSetup
+
+__all__ = ["Predictor", "DelayLines", "regularised_delay", "average_readouts", "Processing"]
+
+# Attitude weights: a nominal guide-delay error (the system is square, 2 guides + roll for 3
+# angles, so the weights only matter if a measurement is added).
+_SIGMA_GUIDE_M = 5e-9
 
 
 class Predictor:
@@ -148,3 +161,63 @@ def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Ten
     sigma = torch.sqrt(var / n)
     sigma = torch.where(n >= 2, sigma, torch.nan)
     return ref[:, 0] + mean_dev, sigma, n.to(torch.int64)
+
+
+class Processing:
+    """DP steps 1–4 (SPEC 10) with their state: structure, baselines, attitude, d_expected.
+
+    Parameters
+    ----------
+    setup : fullsim.batch.BatchSetup
+        The batch (its geometry, device, size and catalog directions are read).
+    sigma_roll_rad : float
+        Roll measurement error used for the attitude weights (> 0).
+    """
+
+    def __init__(self, setup: BatchSetup, sigma_roll_rad: float) -> None:
+        self.setup = setup
+        self.solver = StructureSolver(setup.geometry, device=setup.device)
+        self.state = self.solver.init(setup.B)
+        self.angles = torch.zeros(setup.B, 3, dtype=torch.float64, device=setup.device)
+        self.attitude = AttitudeSolver([_SIGMA_GUIDE_M] * 2, sigma_roll_rad, device=setup.device)
+        self.gain = None
+        self.first = True
+
+    def step(
+        self, gauge_meas_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor
+    ) -> tuple[Tensor, Tensor]:
+        """One step of processing.
+
+        Parameters
+        ----------
+        gauge_meas_m : Tensor[B, 38]
+            Measured gauge lengths, m.
+        guide_meas_m : Tensor[B, 2]
+            Measured guide delays (delay-line metrology + white-light residual), m.
+        roll_meas_rad : Tensor[B]
+            Roll measurement, rad.
+
+        Returns
+        -------
+        d_expected_m : Tensor[B]
+            Expected science delay (R B_science)·S_catalog, m.
+        closure_rms_m : Tensor[B]
+            Structure closure RMS, m.
+        """
+        # A few iterations from the design table in the first step; one per step afterwards.
+        n_iter = 3 if self.first else 1
+        self.state, pos, closure = self.solver.step(self.state, gauge_meas_m, n_iter=n_iter)
+        base = baselines(pos, self.setup.geometry)  # [B, 3, 3]
+        s_cat = self.setup.s_cat_body
+        # Attitude: Gauss-Newton in the first step, then one iteration per step with the gain
+        # frozen there (the Jacobian moves by ~1e-5 relative over the arcsecond rocking, so the
+        # iteration contracts by ~1e-5 and tracks the solution to ~1e-14 rad).
+        att = self.attitude.solve(
+            s_cat[:, 1:], base[:, 1:], guide_meas_m, roll_meas_rad,
+            angles0_rad=self.angles, n_iter=n_iter, gain=self.gain,
+        )  # fmt: skip
+        self.angles = att.angles_rad
+        if self.first:
+            self.gain = self.attitude.gain(s_cat[:, 1:], base[:, 1:], self.angles)
+        self.first = False
+        return expected_delay(att.rotation, base[:, 0], s_cat[:, 0]), closure

@@ -19,7 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
-from fullsim.spacecraft import (
+from fullsim.mission.spacecraft import (
     SIM_CLASSIC,
     Geometry,
     gauge_lengths,

@@ -28,7 +28,8 @@ Choices (where SPEC 10 leaves room):
   new positions (not the linearised residual).  Its expectation for white gauge noise σ is
   σ √((M − 30)/M).
 - Attitude: unknowns (roll, pitch, yaw) with R = R_sched R_small, R_small = R_x R_y R_z
-  (``fullsim.spacecraft.small_rotation``); measurements d_g = (R B_g)·S_g = B_g·(R_smallᵀ s_g)
+  (``fullsim.mission.spacecraft.small_rotation``); measurements
+  d_g = (R B_g)·S_g = B_g·(R_smallᵀ s_g)
   for each guide and the roll measurement, whose model is the roll angle itself (the same
   parameterisation as the truth roll estimator).  Weighted least squares, weights 1/σ², solved
   by Gauss-Newton (Jacobian recomputed each iteration: the lead-in, the reference path) or,
@@ -46,7 +47,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fullsim.spacecraft import (
+from fullsim.mission.spacecraft import (
     SIM_CLASSIC,
     Geometry,
     gauge_lengths,

@@ -28,7 +28,7 @@ Choices where SPEC leaves room (also in docs/model.md):
   runs keep the exact fringe.
 - Random numbers.  The kernel draws nothing itself: it takes pre-drawn standard normals
   (one per cell for the photons, one per cell for the readout), which the driver draws per
-  observation from keyed numpy streams (``fullsim.rng.stream``).  Every output element is a
+  observation from keyed numpy streams (``fullsim.mission.rng.stream``).  Every output element is a
   deterministic function of its own (mean, normal) pair, so results are bit-identical whatever
   the batch composition or order (CPU).  The Poisson variate is the exact inverse CDF of the
   Poisson law at u = Φ(z): k = min{k : P(X <= k) >= Φ(z)}, computed by an asymptotic expansion

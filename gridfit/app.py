@@ -21,9 +21,9 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from fullsim.config import Config, dump_config, load_config
-from fullsim.sky import UAS_RAD, catalog_params
-from gridfit.io import ecliptic_to_icrs
+from fullsim.mission.config import Config, dump_config, load_config
+from fullsim.mission.sky import UAS_RAD, catalog_params
+from gridfit.export import ecliptic_to_icrs
 from gridfit.score import score
 from gridfit.solver import BASELINE_OPTIONS, GridSolution, solve
 from gridfit.synthetic import synthetic_delays
@@ -61,14 +61,14 @@ def _resolve_config(config, schedule_dir: Path, meta: dict) -> Config:
     if "config_toml" in meta:
         import tomllib
 
-        from fullsim.config import config_from_dict
+        from fullsim.mission.config import config_from_dict
 
         return config_from_dict(tomllib.loads(meta["config_toml"]))
     return Config()
 
 
 def _read_delays(path: Path) -> pd.DataFrame:
-    from fullsim.provenance import read_parquet
+    from fullsim.mission.io import read_parquet
 
     if not path.is_file():
         raise ValueError(f"delay file {str(path)!r} does not exist")
@@ -188,7 +188,7 @@ def run_gridfit(
         Bad inputs (missing files, NaNs, unknown ids, non-positive formal errors, a network
         that is not connected, ...), before anything is written.
     """
-    from fullsim.provenance import (
+    from fullsim.mission.io import (
         code_version,
         command_line,
         provenance,
@@ -196,7 +196,7 @@ def run_gridfit(
         write_parquet,
         write_text_atomic,
     )
-    from fullsim.schedule import read_schedule
+    from fullsim.mission.schedule import read_schedule
     from gridfit.plots import plot_errors
 
     t0 = time.perf_counter()

@@ -1,6 +1,6 @@
 """Grid solution (SPEC 13), the observation model and its Jacobian.
 
-In: star parameters (λ, β, μ_λ*, μ_β, ϖ at t_ref, as in :mod:`fullsim.sky`), observation
+In: star parameters (λ, β, μ_λ*, μ_β, ϖ at t_ref, as in :mod:`fullsim.mission.sky`), observation
 times, and per-tile baseline state (scheduled body axes, two rotation angles, offset, length).
 Out: model delays ``d = B_tile · u_star(t) + C_tile`` in metres and their partial derivatives
 with respect to the star and tile updates used by the Gauss–Newton solver.
@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fullsim.sky import position_partials
+from fullsim.mission.sky import position_partials
 
 __all__ = [
     "orthonormal_axes",
@@ -211,7 +211,7 @@ def model_and_partials(
     -----
     A small rotation ω turns B into B + ω × B; for ω = α ŷ + γ ẑ, ω × x̂ = −α ẑ + γ ŷ, which
     gives the two angle columns.  The star columns are L x̂ᵀ ∂u/∂p from
-    :func:`fullsim.sky.position_partials`, the λ column divided by cos β for δλ*.
+    :func:`fullsim.mission.sky.position_partials`, the λ column divided by cos β for δλ*.
     """
     u, J = position_partials(params_obs, t_s, t_ref_s, partials=True)
     xu = np.sum(x * u, axis=-1)

@@ -1,7 +1,8 @@
 """Grid solution (SPEC 13), scoring against the truth.
 
 In: estimated and true star parameters at t_ref (``[N, 5]``, units of
-:func:`fullsim.sky.catalog_params`) and optionally the formal errors.  Out: the catalog error —
+:func:`fullsim.mission.sky.catalog_params`) and optionally the formal errors.  Out: the catalog
+error —
 RMS over the stars of the errors in λ cos β and β (µas), in each proper-motion component
 (µas/yr) and in parallax (µas) — after removing the best-fit rigid rotation (three angles) and
 spin (three rates) between estimate and truth, what was removed, and actual-to-formal ratios.
@@ -18,7 +19,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fullsim.sky import UAS_RAD, east_north, unit_vector
+from fullsim.mission.sky import UAS_RAD, east_north, unit_vector
 
 __all__ = ["star_errors", "fit_rotation_spin", "score", "apply_frame_rotation", "rotation_matrix"]
 

@@ -53,10 +53,10 @@ from scipy.sparse import coo_matrix
 from scipy.sparse.csgraph import connected_components, shortest_path
 from tqdm.auto import tqdm
 
-from fullsim.sky import MAS_RAD, UAS_RAD, catalog_params, east_north, unit_vector
+from fullsim.mission.delayfile import usable_observations, validate_delays
+from fullsim.mission.sky import MAS_RAD, UAS_RAD, catalog_params, east_north, unit_vector
 from gridfit._threads import blas_threads as _blas_threads
 from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
-from gridfit.io import usable_observations, validate_delays
 from gridfit.model import (
     apply_star_update,
     model_and_partials,
@@ -84,8 +84,8 @@ class GridFitError(ValueError):
 class GridSolution:
     """Result of :func:`solve` (in the manner of ``scipy.optimize.OptimizeResult``).
 
-    Units: star parameters as in :func:`fullsim.sky.catalog_params` (rad, rad, rad/yr, rad/yr,
-    rad); formal errors of (λ*, β, μ_λ*, μ_β, ϖ) in rad, rad, rad/yr, rad/yr, rad, with
+    Units: star parameters as in :func:`fullsim.mission.sky.catalog_params` (rad, rad, rad/yr,
+    rad/yr, rad); formal errors of (λ*, β, μ_λ*, μ_β, ϖ) in rad, rad, rad/yr, rad/yr, rad, with
     λ* = λ cos β; tile parameters (rot_y rad, rot_z rad, offset m, length m).
     """
 
@@ -439,7 +439,8 @@ def solve(
     Raises
     ------
     ValueError
-        Bad inputs (see :func:`gridfit.io.validate_delays`), too few observations of a star,
+        Bad inputs (see :func:`fullsim.mission.delayfile.validate_delays`), too few observations
+        of a star,
         a network that is not connected, or a normal matrix that is not positive definite
         (:class:`GridFitError`, naming the star).
     """

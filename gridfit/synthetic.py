@@ -17,8 +17,8 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from fullsim.rng import stream
-from fullsim.sky import ARCSEC_RAD, catalog_params, position_of_date
+from fullsim.mission.rng import stream
+from fullsim.mission.sky import ARCSEC_RAD, catalog_params, position_of_date
 from gridfit.model import orthonormal_axes, rotate_axes
 
 __all__ = ["plant_tiles", "synthetic_delays", "SYNTHETIC_FLAG"]

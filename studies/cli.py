@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from fullsim.config import Config, ConfigError, dump_config, load_config
+from fullsim.mission.config import Config, ConfigError, dump_config, load_config
 
 app = typer.Typer(
     add_completion=False,
@@ -53,8 +53,8 @@ def resolve(config: Path | None, seed: int | None) -> tuple[Config, int]:
 @app.command()
 def schedule(config: ConfigOpt = None, out: OutOpt = Path("out/schedule"), seed: SeedOpt = None):
     """Generate the catalogs and the observing schedule (SPEC 2-3)."""
-    from fullsim.provenance import command_line, write_json_atomic, write_text_atomic
-    from fullsim.schedule import make_schedule, write_schedule
+    from fullsim.mission.io import command_line, write_json_atomic, write_text_atomic
+    from fullsim.mission.schedule import make_schedule, write_schedule
     from studies.plots import plot_sky
 
     cfg, seed = resolve(config, seed)
@@ -210,8 +210,8 @@ def demo(
 ):
     """The end-to-end demo: schedule → fastsim → gridfit → score, plus one fullsim
     observation's feed-forward diagnostics."""
-    from fullsim.provenance import command_line, write_json_atomic, write_text_atomic
-    from fullsim.schedule import make_schedule, write_schedule
+    from fullsim.mission.io import command_line, write_json_atomic, write_text_atomic
+    from fullsim.mission.schedule import make_schedule, write_schedule
     from gridfit.app import run_gridfit
     from studies.mission import run_mission
     from studies.plots import plot_sky
@@ -351,7 +351,7 @@ def calibrate(
         typer.echo(_json.dumps(shown, indent=2))
         return
     from calibrate.core import run_calibration
-    from fullsim.provenance import code_version, command_line
+    from fullsim.mission.io import code_version, command_line
 
     cfg, seed = resolve(config, seed)
     try:

@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from fullsim.config import Config
+from fullsim.mission.config import Config
 from studies.mission import tile_starts
 from studies.study import (
     check_options,
@@ -122,9 +122,9 @@ def run_feedforward(
     """
     import torch
 
-    from fullsim.provenance import provenance, read_parquet, write_parquet
+    from fullsim.mission.io import provenance, read_parquet, write_parquet
+    from fullsim.mission.schedule import SCHEDULE_FILES
     from fullsim.run import simulate_batch
-    from fullsim.schedule import SCHEDULE_FILES
     from studies.study_plots import plot_feedforward, plot_fringes
 
     o = check_options("feed-forward", options, DEFAULTS)

@@ -23,8 +23,8 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from fullsim.config import Config, config_from_dict, dump_config
-from fullsim.provenance import (
+from fullsim.mission.config import Config, config_from_dict, dump_config
+from fullsim.mission.io import (
     code_version,
     command_line,
     provenance,
@@ -33,7 +33,7 @@ from fullsim.provenance import (
     write_parquet,
     write_text_atomic,
 )
-from fullsim.schedule import SCHEDULE_FILES
+from fullsim.mission.schedule import SCHEDULE_FILES
 from studies.runner import TaskSpec, collect, run_tasks
 
 __all__ = ["parse_tiles", "run_mission", "mission_task", "tile_starts", "FIDELITIES"]
@@ -321,7 +321,7 @@ def run_mission(
         write_parquet(df, out / f"{name}.parquet", {**meta, "table": name})
     write_text_atomic(out / "config.toml", config_toml)
     wall = time.perf_counter() - t0
-    from fullsim.run import FLAG_LOCK_LOSS
+    from fullsim.mission.delayfile import FLAG_LOCK_LOSS
 
     summary = {
         "fidelity": fidelity,

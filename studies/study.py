@@ -13,10 +13,10 @@ Studies (``STUDIES``):
 - ``feed-forward`` (SPEC 15.3): :mod:`studies.feedforward`;
 - ``calibration`` (SPEC 14): the white-light law of the calibration file in use, plotted.
 
-A study TOML file keeps the physical configuration (validated by :mod:`fullsim.config`, every
-key known) apart from the study's own options, which live under ``[study]`` and are validated
-by the study (unknown options are refused with the list of allowed ones).  Options passed as
-keyword arguments override those of the file.
+A study TOML file keeps the physical configuration (validated by
+:mod:`fullsim.mission.config`, every key known) apart from the study's own options, which live
+under ``[study]`` and are validated by the study (unknown options are refused with the list
+of allowed ones).  Options passed as keyword arguments override those of the file.
 
 Command line (``simsim study NAME --config FILE --out DIR [--seed N] [--scheduler ADDR]
 [--workers N] [--option KEY=VALUE ...]``): pass the file's path as ``cfg`` so that its
@@ -38,7 +38,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from fullsim.config import Config, ConfigError, config_from_dict, dump_config, load_config
+from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, load_config
 
 __all__ = [
     "STUDIES",
@@ -197,7 +197,7 @@ def write_results(
     dict
         ``{"<name>.parquet": path, "<name>.csv": path}``.
     """
-    from fullsim.provenance import provenance, write_parquet, write_text_atomic
+    from fullsim.mission.io import provenance, write_parquet, write_text_atomic
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -209,14 +209,14 @@ def write_results(
 
 def write_resolved_config(out_dir: str | Path, cfg: Config, name: str = "config.toml") -> str:
     """Write the resolved configuration (every key) beside the study's outputs."""
-    from fullsim.provenance import write_text_atomic
+    from fullsim.mission.io import write_text_atomic
 
     return str(write_text_atomic(Path(out_dir) / name, dump_config(cfg)))
 
 
 def write_summary(out_dir: str | Path, summary: Mapping[str, Any]) -> dict[str, Any]:
     """Add provenance and write ``summary.json``; return the cleaned summary."""
-    from fullsim.provenance import code_version, command_line, write_json_atomic
+    from fullsim.mission.io import code_version, command_line, write_json_atomic
 
     s = dict(summary)
     s.setdefault("code_version", code_version())
@@ -239,12 +239,12 @@ def ensure_schedule(cfg: Config, seed: int, sched_dir: str | Path) -> tuple[Path
     -------
     sched_dir : Path
     summary : dict
-        The schedule's summary figures (``fullsim.schedule.summarize``).
+        The schedule's summary figures (``fullsim.mission.schedule.summarize``).
     """
     import json
 
-    from fullsim.provenance import read_provenance, write_json_atomic, write_text_atomic
-    from fullsim.schedule import SCHEDULE_FILES, make_schedule, summarize, write_schedule
+    from fullsim.mission.io import read_provenance, write_json_atomic, write_text_atomic
+    from fullsim.mission.schedule import SCHEDULE_FILES, make_schedule, summarize, write_schedule
 
     d = Path(sched_dir)
     text = dump_config(cfg)

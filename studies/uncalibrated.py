@@ -73,7 +73,7 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from fullsim.config import Config, config_from_dict, dump_config
+from fullsim.mission.config import Config, config_from_dict, dump_config
 from studies.runner import TaskSpec, collect, run_tasks, sha256_file
 from studies.study import (
     check_options,
@@ -135,7 +135,7 @@ def _with_uncal(cfg: Config, form: str, sigma_m: float) -> Config:
 @functools.lru_cache(maxsize=4)
 def _random_field(seed: int, corr_length: float):
     """The mission's random field g (building one costs seconds: kept per process)."""
-    from fullsim.noise import RandomField
+    from fullsim.whpert import RandomField
 
     return RandomField(seed, corr_length)
 
@@ -145,7 +145,7 @@ def uncalibrated_term_m(
 ) -> np.ndarray:
     """The field-dependent science delay-line error of each observation (SPEC 15.1), metres.
 
-    The same quantity as :func:`fullsim.noise.uncalibrated_error_m` (cubic: σ_u (δφ³ + δθ³);
+    The same quantity as :func:`fullsim.whpert.uncalibrated_error_m` (cubic: σ_u (δφ³ + δθ³);
     random: σ_u g(δφ, δθ) with the mission's field from the stream ``uncalibrated.field`` of
     ``seed``), evaluated in chunks with the field built once per process, so that it serves
     a whole mission at once.
@@ -334,9 +334,9 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
     the score :func:`gridfit.score`, as in ``simsim gridfit``, without that command's maps and
     ECSV export (its figure alone costs more than a small solve).
     """
-    from fullsim.provenance import provenance, read_parquet, write_json_atomic, write_parquet
-    from fullsim.schedule import read_schedule
-    from fullsim.sky import UAS_RAD, catalog_params
+    from fullsim.mission.io import provenance, read_parquet, write_json_atomic, write_parquet
+    from fullsim.mission.schedule import read_schedule
+    from fullsim.mission.sky import UAS_RAD, catalog_params
     from gridfit import score, solve
 
     p = task.params
@@ -551,7 +551,7 @@ def run_uncalibrated(
 
 
 def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_label) -> dict:
-    from fullsim.provenance import code_version
+    from fullsim.mission.io import code_version
     from studies.mission import run_mission
     from studies.study_plots import plot_uncalibrated
 

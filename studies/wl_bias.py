@@ -43,8 +43,8 @@ import numpy as np
 import pandas as pd
 import torch
 
-from fullsim.config import Config
-from fullsim.rng import stream
+from fullsim.mission.config import Config
+from fullsim.mission.rng import stream
 from studies.study import check_options, write_resolved_config, write_results, write_summary
 
 __all__ = ["DEFAULTS", "bias_table", "run_wl_bias"]

@@ -48,7 +48,7 @@ def pytest_collection_modifyitems(config, items):
 @pytest.fixture(scope="session")
 def test_config():
     """The test-scale configuration (configs/test.toml)."""
-    from fullsim.config import load_config
+    from fullsim.mission.config import load_config
 
     return load_config(CONFIGS / "test.toml")
 
@@ -56,7 +56,7 @@ def test_config():
 @pytest.fixture(scope="session")
 def test_schedule(test_config):
     """The test-scale schedule, generated once per session."""
-    from fullsim.schedule import make_schedule
+    from fullsim.mission.schedule import make_schedule
 
     return make_schedule(test_config)
 

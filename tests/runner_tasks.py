@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 import pandas as pd
 
-from fullsim.rng import stream
+from fullsim.mission.rng import stream
 from studies.runner import TaskSpec, run_tasks
 
 #: Seconds each task sleeps (read from the environment so that it is not part of the task spec).

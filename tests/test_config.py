@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 from typer.testing import CliRunner
 
-from fullsim.config import Config, ConfigError, config_from_dict, dump_config, load_config
+from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, load_config
 from studies.cli import app
 
 from .conftest import CONFIGS
@@ -116,7 +116,7 @@ def test_schedule_command_outputs(tmp_path):
     resolved = load_config(out / "config.toml")
     assert resolved.run.seed == 3 and resolved.schedule.n_tiles == 2000
 
-    from fullsim.provenance import read_provenance
+    from fullsim.mission.io import read_provenance
 
     meta = read_provenance(out / "schedule_true.parquet")
     assert meta["seed"] == 3 and meta["stage"] == "schedule"

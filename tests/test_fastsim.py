@@ -9,9 +9,9 @@ import pytest
 
 from fastsim.law import DEFAULT_CALIBRATION, REQUIRED_FIELDS, WhiteLightLaw, load_law
 from fastsim.run import simulate_batch_fast
-from fullsim.config import load_config
+from fullsim.mission.config import load_config
+from fullsim.mission.schedule import make_schedule
 from fullsim.run import simulate_batch
-from fullsim.schedule import make_schedule
 
 from .conftest import CONFIGS
 from .test_fullsim import NO_ERRORS
@@ -119,7 +119,7 @@ def test_grid_fit_catalog_error_agrees_between_fidelities(tmp_path):
     the surrogate's law averages the fullsim fringe errors, so a ±35 % band is a loose
     model-level check rather than a statistical one (~10σ); the measured ratio is printed.
     """
-    from fullsim.schedule import write_schedule
+    from fullsim.mission.schedule import write_schedule
     from gridfit.app import run_gridfit
     from studies.mission import run_mission
 

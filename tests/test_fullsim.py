@@ -12,11 +12,12 @@ import pytest
 import torch
 from scipy.spatial.transform import Rotation
 
-from fullsim.config import load_config
 from fullsim.dp import Predictor
-from fullsim.run import FLAG_LOCK_LOSS, simulate_batch
-from fullsim.schedule import make_schedule
-from fullsim.sky import ARCSEC_RAD
+from fullsim.mission.config import load_config
+from fullsim.mission.delayfile import FLAG_LOCK_LOSS
+from fullsim.mission.schedule import make_schedule
+from fullsim.mission.sky import ARCSEC_RAD
+from fullsim.run import simulate_batch
 
 from .conftest import CONFIGS
 
@@ -72,7 +73,7 @@ def test_perfect_fringes_no_errors_give_breg_dot_true_star(nominal_small):
 
 def mean_true_baseline(rows, cfg, n_ms_lead, n_ms):
     """⟨R_sched R_rock(t) B_design⟩ over the integration, from SPEC 4 with scipy rotations."""
-    from fullsim.spacecraft import SIM_CLASSIC
+    from fullsim.mission.spacecraft import SIM_CLASSIC
 
     b_body = SIM_CLASSIC.design_baselines_m[0]
     A = cfg.spacecraft.rock_amplitude_arcsec * ARCSEC_RAD

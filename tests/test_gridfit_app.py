@@ -7,11 +7,11 @@ import json
 import numpy as np
 import pytest
 
-from fullsim.config import Config, dump_config
-from fullsim.provenance import read_parquet, read_provenance, write_parquet, write_text_atomic
-from fullsim.schedule import make_schedule, write_schedule
+from fullsim.mission.config import Config, dump_config
+from fullsim.mission.io import read_parquet, read_provenance, write_parquet, write_text_atomic
+from fullsim.mission.schedule import make_schedule, write_schedule
 from gridfit.app import SUMMARY_KEYS, run_gridfit
-from gridfit.io import ecliptic_to_icrs
+from gridfit.export import ecliptic_to_icrs
 
 OUTPUTS = (
     "catalog_estimated.parquet",

@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fullsim.sky import MAS_RAD, unit_vector
+from fullsim.mission.sky import MAS_RAD, unit_vector
 from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
 from gridfit.model import (
     apply_star_update,

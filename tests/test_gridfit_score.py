@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fullsim.config import Config
-from fullsim.schedule import make_schedule
-from fullsim.sky import MAS_RAD, UAS_RAD, YEAR_S, catalog_params, east_north, unit_vector
+from fullsim.mission.config import Config
+from fullsim.mission.schedule import make_schedule
+from fullsim.mission.sky import MAS_RAD, UAS_RAD, YEAR_S, catalog_params, east_north, unit_vector
 from gridfit.model import orthonormal_axes, rotate_axes, rotation_angles
 from gridfit.score import apply_frame_rotation, rotation_matrix, score, star_errors
 from gridfit.solver import solve

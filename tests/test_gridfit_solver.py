@@ -7,9 +7,16 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from fullsim.config import Config
-from fullsim.schedule import make_schedule
-from fullsim.sky import UAS_RAD, YEAR_S, catalog_params, east_north, position_partials, unit_vector
+from fullsim.mission.config import Config
+from fullsim.mission.schedule import make_schedule
+from fullsim.mission.sky import (
+    UAS_RAD,
+    YEAR_S,
+    catalog_params,
+    east_north,
+    position_partials,
+    unit_vector,
+)
 from gridfit._threads import blas_threads
 from gridfit.model import rotate_axes, rotation_angles
 from gridfit.score import (
@@ -349,7 +356,7 @@ def test_nominal_scale_noise_free_recovery():
     import time
     from pathlib import Path
 
-    from fullsim.config import load_config
+    from fullsim.mission.config import load_config
 
     cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "nominal.toml")
     sched = make_schedule(cfg)

@@ -7,8 +7,8 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fullsim.sky import ARCSEC_RAD, catalog_params, position_of_date
-from gridfit.io import DELAY_COLUMNS
+from fullsim.mission.delayfile import DELAY_COLUMNS
+from fullsim.mission.sky import ARCSEC_RAD, catalog_params, position_of_date
 from gridfit.synthetic import SYNTHETIC_FLAG, plant_tiles, synthetic_delays
 
 SIGMA = 0.35e-9

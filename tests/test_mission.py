@@ -14,8 +14,8 @@ from pathlib import Path
 
 import pytest
 
-from fullsim.config import dump_config
-from fullsim.schedule import make_schedule, write_schedule
+from fullsim.mission.config import dump_config
+from fullsim.mission.schedule import make_schedule, write_schedule
 
 ROOT = Path(__file__).resolve().parent.parent
 

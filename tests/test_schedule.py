@@ -7,8 +7,8 @@ import hashlib
 import numpy as np
 import pytest
 
-from fullsim.schedule import SCHEDULE_FILES, fibonacci_sphere, make_schedule, write_schedule
-from fullsim.sky import catalog_params, position_of_date, sun_direction
+from fullsim.mission.schedule import SCHEDULE_FILES, fibonacci_sphere, make_schedule, write_schedule
+from fullsim.mission.sky import catalog_params, position_of_date, sun_direction
 
 
 def vec(df, prefix):

@@ -7,8 +7,8 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fullsim.config import SkySection
-from fullsim.sky import (
+from fullsim.mission.config import SkySection
+from fullsim.mission.sky import (
     MAS_RAD,
     YEAR_S,
     east_north,

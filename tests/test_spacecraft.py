@@ -1,4 +1,4 @@
-"""Tests of fullsim.spacecraft (SPEC 4): geometry table, gauges, as-built offsets, motions."""
+"""Tests of fullsim.mission.spacecraft (SPEC 4): geometry, gauges, as-built offsets, motions."""
 
 from __future__ import annotations
 
@@ -11,7 +11,7 @@ import torch
 from scipy.optimize import minimize_scalar
 from scipy.spatial.transform import Rotation
 
-from fullsim.spacecraft import (
+from fullsim.mission.spacecraft import (
     DESIGNS,
     ROCK_SHAPE_PEAK,
     SIM_CLASSIC,

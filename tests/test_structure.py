@@ -11,7 +11,7 @@ import torch
 from scipy.optimize import least_squares
 from scipy.spatial.transform import Rotation
 
-from fullsim.spacecraft import SIM_CLASSIC, as_built_positions_m
+from fullsim.mission.spacecraft import SIM_CLASSIC, as_built_positions_m
 from fullsim.structure import (
     AttitudeSolver,
     StructureSolver,

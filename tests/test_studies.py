@@ -27,7 +27,7 @@ import pandas as pd
 import pytest
 from PIL import Image
 
-from fullsim.config import load_config
+from fullsim.mission.config import load_config
 from studies import study_plots
 from studies.study import STUDIES, load_study_config, parse_option, run_study
 from studies.uncalibrated import (
@@ -53,7 +53,7 @@ def study_config():
 @pytest.fixture(scope="module")
 def schedules(study_config):
     """Schedules of the main and the check scale (a fraction of a second each)."""
-    from fullsim.schedule import make_schedule
+    from fullsim.mission.schedule import make_schedule
 
     cfg, _, ccfg = study_config
     return {"fast": (cfg, make_schedule(cfg)), "full": (ccfg, make_schedule(ccfg))}

@@ -30,9 +30,9 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 
-from fullsim.config import Config
-from fullsim.rng import stream
-from fullsim.sky import (
+from fullsim.mission.config import Config
+from fullsim.mission.rng import stream
+from fullsim.mission.sky import (
     YEAR_S,
     catalog_params,
     east_north,
@@ -361,7 +361,7 @@ def write_schedule(sched: Schedule, cfg: Config, out_dir, seed: int) -> dict[str
     """
     from pathlib import Path
 
-    from fullsim.provenance import provenance, write_parquet
+    from fullsim.mission.io import provenance, write_parquet
 
     out = Path(out_dir)
     meta = provenance(
@@ -397,7 +397,7 @@ def read_schedule(sched_dir):
     """
     from pathlib import Path
 
-    from fullsim.provenance import read_parquet, read_provenance
+    from fullsim.mission.io import read_parquet, read_provenance
 
     d = Path(sched_dir)
     missing = [n for n in SCHEDULE_FILES if not (d / n).is_file()]

@@ -23,7 +23,7 @@ import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from fullsim.config import Config, dump_config
+from fullsim.mission.config import Config, dump_config
 
 __all__ = [
     "code_version",
@@ -44,7 +44,7 @@ def code_version() -> str:
         version = metadata.version("simsim")
     except metadata.PackageNotFoundError:
         version = "0+unknown"
-    root = Path(__file__).resolve().parent.parent
+    root = Path(__file__).resolve().parents[2]
 
     def git(*args: str) -> str:
         return subprocess.run(

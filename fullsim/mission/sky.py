@@ -15,7 +15,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from fullsim.rng import stream
+from fullsim.mission.rng import stream
 
 __all__ = [
     "YEAR_S",
@@ -188,7 +188,7 @@ def make_catalogs(sky, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
 
     Parameters
     ----------
-    sky : fullsim.config.SkySection
+    sky : fullsim.mission.config.SkySection
         Star counts, magnitudes, truth distributions and a-priori errors.
     seed : int
         Run seed; the draws use the streams ``catalog.truth`` and ``catalog.apriori``.

@@ -1,18 +1,14 @@
-"""Grid solution (SPEC 11, 13) edges: validating the inputs, exporting the catalog.
+"""The delay-measurement file (model §11): its columns, flags and checks.
 
-In: the delay-measurement table (``delays.parquet``, docs/schemas.md), the a-priori catalog and
-optionally the a-priori schedule.  Out: ``ValueError`` naming the first problem found (before
-anything is computed or written), the selection of usable observations, and the estimated
-catalog as an astropy Table with units and ICRS coordinates (ECSV export).
+In: a delay table as both fidelities write it (``delays.parquet``, docs/schemas.md), the
+a-priori catalog and optionally the a-priori schedule.  Out: ``ValueError`` naming the first
+problem found (before anything is computed or written) and the selection of usable
+observations.  This is the contract between the simulators and the grid fit; both sides import
+it from here.
 
-Choices:
-
-- Observations flagged for lock loss (bit 0) or structure closure (bit 1) are left out of the
-  fit and counted; bit 2 (synthetic) is informational.
-- The ecliptic of the catalog is taken as astropy's ``BarycentricMeanEcliptic`` of J2000: the
-  catalog is barycentric (parallax is a parameter) and the mean ecliptic and equinox of J2000
-  is the conventional astrometric ecliptic.  RA/Dec are ICRS; proper motions are rotated with
-  the positions (both frames are barycentric and non-rotating, so that is exact).
+Flags (bit field ``flags``): bit 0 lock loss, bit 1 structure closure, bit 2 synthetic.  The grid
+fit leaves out observations flagged for lock loss or structure closure and counts them; bit 2 is
+informational.
 """
 
 from __future__ import annotations
@@ -21,13 +17,18 @@ import numpy as np
 import pandas as pd
 
 __all__ = [
+    "FLAG_LOCK_LOSS",
+    "FLAG_CLOSURE",
+    "FLAG_SYNTHETIC",
     "DELAY_COLUMNS",
     "EXCLUDE_FLAGS",
     "validate_delays",
     "usable_observations",
-    "ecliptic_to_icrs",
 ]
 
+FLAG_LOCK_LOSS = 1
+FLAG_CLOSURE = 2
+FLAG_SYNTHETIC = 4
 # Columns the grid fit reads; it never reads ``true_*`` columns.
 DELAY_COLUMNS = (
     "obs_id",
@@ -41,7 +42,7 @@ DELAY_COLUMNS = (
     "breg_z_m",
 )
 # Lock loss (bit 0) and structure closure (bit 1).
-EXCLUDE_FLAGS = 0b011
+EXCLUDE_FLAGS = FLAG_LOCK_LOSS | FLAG_CLOSURE
 _CATALOG_COLUMNS = (
     "star_id",
     "lon_rad",
@@ -154,42 +155,3 @@ def usable_observations(delays: pd.DataFrame, exclude_flags: int = EXCLUDE_FLAGS
     if "flags" not in delays.columns:
         return np.ones(len(delays), dtype=bool)
     return (delays["flags"].to_numpy(np.int64) & int(exclude_flags)) == 0
-
-
-def ecliptic_to_icrs(
-    lon_rad: np.ndarray,
-    lat_rad: np.ndarray,
-    pm_lon_mas_per_yr: np.ndarray,
-    pm_lat_mas_per_yr: np.ndarray,
-) -> dict[str, np.ndarray]:
-    """ICRS RA/Dec (degrees) and proper motions (mas/yr) of ecliptic catalog entries.
-
-    Parameters
-    ----------
-    lon_rad, lat_rad : ndarray[N]
-        Ecliptic longitude and latitude (BarycentricMeanEcliptic, equinox J2000), radians.
-    pm_lon_mas_per_yr, pm_lat_mas_per_yr : ndarray[N]
-        μ_λ* (= μ_λ cos β) and μ_β, mas/yr.
-
-    Returns
-    -------
-    dict
-        ``ra_deg``, ``dec_deg``, ``pmra_mas_per_yr`` (μ_α*), ``pmdec_mas_per_yr``.
-    """
-    import astropy.units as u
-    from astropy.coordinates import ICRS, BarycentricMeanEcliptic, SkyCoord
-
-    c = SkyCoord(
-        lon=np.asarray(lon_rad) * u.rad,
-        lat=np.asarray(lat_rad) * u.rad,
-        pm_lon_coslat=np.asarray(pm_lon_mas_per_yr) * u.mas / u.yr,
-        pm_lat=np.asarray(pm_lat_mas_per_yr) * u.mas / u.yr,
-        frame=BarycentricMeanEcliptic(equinox="J2000"),
-    )
-    e = c.transform_to(ICRS())
-    return {
-        "ra_deg": e.ra.to_value(u.deg),
-        "dec_deg": e.dec.to_value(u.deg),
-        "pmra_mas_per_yr": e.pm_ra_cosdec.to_value(u.mas / u.yr),
-        "pmdec_mas_per_yr": e.pm_dec.to_value(u.mas / u.yr),
-    }

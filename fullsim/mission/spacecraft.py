@@ -48,7 +48,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fullsim.rng import stream
+from fullsim.mission.rng import stream
 
 __all__ = [
     "Geometry",

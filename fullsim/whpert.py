@@ -28,14 +28,24 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass, field
+from typing import TYPE_CHECKING
 
 import numpy as np
 import torch
+from torch import Tensor
 
-from fullsim.rng import stream
+from fullsim.mission.rng import stream
+
+if TYPE_CHECKING:  # annotations only: fullsim.batch imports this module
+    from fullsim.batch import BatchSetup
 
 __all__ = [
+    "N_GAUGE",
+    "N_LINES",
     "N_WALK",
+    "WALK_KNOT_MS",
+    "WalkBridge",
+    "metrology",
     "ObsNoise",
     "delay_line_zero_points_m",
     "walk_anchors",
@@ -157,6 +167,37 @@ def _mission_offsets(seed, tile_starts, sched, lead_in_s, sigma2_per_s) -> np.nd
     return out
 
 
+class WalkBridge:
+    """Random-walk values of the 41 channels (38 gauges, 3 delay lines) inside a batch.
+
+    The walk is anchored at the start and end of each observation's simulated span
+    (:func:`walk_anchors`); :meth:`advance` draws the next knot as an exact
+    Brownian bridge towards the end anchor, and :meth:`at` interpolates linearly between knots.
+    """
+
+    def __init__(self, start: Tensor, end: Tensor, sigma_per_sqrt_s: Tensor, span_s: float):
+        self.prev, self.end, self.sig, self.span_s = start, end, sigma_per_sqrt_s, span_s
+        self.t_prev = 0.0
+        self.next, self.t_next = start, 0.0
+
+    def advance(self, t_next_s: float, z: Tensor) -> None:
+        """Move the knot window to [current knot, ``t_next_s``] with bridge normals ``z[B, 41]``."""
+        self.prev, self.t_prev = self.next, self.t_next
+        t_a, t_b, t_e = self.t_prev, t_next_s, self.span_s
+        if t_b < t_e:
+            frac = (t_b - t_a) / (t_e - t_a)
+            sd = self.sig * math.sqrt((t_b - t_a) * (t_e - t_b) / (t_e - t_a))
+            self.next = self.prev + frac * (self.end - self.prev) + sd * z
+        else:
+            self.next = self.end
+        self.t_next = t_b
+
+    def at(self, t_s: float) -> Tensor:
+        """Walk values ``[B, 41]`` at ``t_s`` (seconds from the span start) inside the window."""
+        w = (t_s - self.t_prev) / (self.t_next - self.t_prev)
+        return self.prev + w * (self.next - self.prev)
+
+
 @dataclass
 class ObsNoise:
     """Per-observation keyed generators of standard normals for a batch.
@@ -258,3 +299,47 @@ def uncalibrated_error_m(
 def _random_field(seed: int, corr_length: float) -> RandomField:
     """The mission's random field, built once per process (its normalisation takes seconds)."""
     return RandomField(seed, corr_length)
+
+
+def metrology(
+    setup: BatchSetup,
+    gauge_true_m: Tensor,
+    line_m: Tensor,
+    roll_true_rad: Tensor,
+    walk_m: Tensor,
+    z_gauge: Tensor,
+    z_line: Tensor,
+    z_roll: Tensor,
+    white_scale: float = 1.0,
+) -> tuple[Tensor, Tensor, Tensor]:
+    """WHPERT's metrology errors (SPEC 8): measured gauges, delay-line lengths and roll.
+
+    Parameters
+    ----------
+    setup : fullsim.batch.BatchSetup
+        The batch (its configuration, delay-line offsets and roll error are read).
+    gauge_true_m : Tensor[B, 38]
+        True gauge lengths, m.
+    line_m : Tensor[B, 3]
+        True delay-line settings (science, guide A, guide B), m.
+    roll_true_rad : Tensor[B]
+        True roll relative to the scheduled attitude, rad.
+    walk_m : Tensor[B, 41]
+        Random-walk values of the step (gauges, then delay lines), m.
+    z_gauge, z_line, z_roll : Tensor
+        Standard normals ``[B, 38]``, ``[B, 3]``, ``[B]``.
+    white_scale : float
+        Factor on every white error: 1 at 1 ms, 1/√(τ / 1 ms) in the surrogate (SPEC 12).
+
+    Returns
+    -------
+    gauge_meas_m, line_meas_m, roll_meas_rad : Tensor
+        Measured values; the delay-line ones include the fixed zero points and, for the
+        science line, the field-dependent calibration error.
+    """
+    e = setup.cfg.errors
+    gauge = gauge_true_m + (e.gauge_white_m * white_scale) * z_gauge + walk_m[:, :N_GAUGE]
+    white = (e.delay_line_white_m * white_scale) * z_line
+    line = line_m + setup.line_offset + white + walk_m[:, N_GAUGE:]
+    roll_sigma = setup.sig_roll * white_scale if e.roll else 0.0
+    return gauge, line, roll_true_rad + roll_sigma * z_roll
