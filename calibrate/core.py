@@ -41,7 +41,9 @@ import numpy as np
 import pandas as pd
 from scipy.optimize import least_squares
 
+from fastsim.law import WhiteLightLaw
 from fullsim.mission.config import Config, config_from_dict, dump_config
+from fullsim.mission.delayfile import FLAG_LOCK_LOSS
 
 __all__ = [
     "calibration_config",
@@ -146,9 +148,11 @@ def calibration_task(task) -> pd.DataFrame:
         e = ex["sci_err_m"][b, :n_ro]
         for r in block_statistics(e, n_co, n_ro // 2):
             recs.append({**base, "source": "science", **r})
+        # The observation's lock record: its delay-file flags and lost readouts.
         recs.append(
-            {**base, "source": "lock", "tau_ms": 0, "n_blocks": int(res.delays["flags"][b]),
-             "ss_m2": float(res.delays["n_lost_readouts"][b])}
+            {**base, "source": "lock", "tau_ms": 0, "n_blocks": 0, "ss_m2": 0.0,
+             "flags": int(res.delays["flags"][b]),
+             "n_lost_readouts": int(res.delays["n_lost_readouts"][b])}
         )  # fmt: skip
     return pd.DataFrame(recs)
 
@@ -167,6 +171,7 @@ def _pool(stats: pd.DataFrame) -> pd.DataFrame:
     s = stats[stats["source"] != "lock"].copy()
     s["dof"] = s["n_blocks"] - 1
     s["kind"] = np.where(s["source"] == "science", "science", "guide")
+    s = s.drop(columns=["flags", "n_lost_readouts"], errors="ignore")
     g = s.groupby(["kind", "mag", "tau_ms"], as_index=False).agg(
         ss_m2=("ss_m2", "sum"), dof=("dof", "sum"), n_obs=("obs_id", "nunique")
     )
@@ -318,12 +323,10 @@ def run_calibration(
         parts = map_tasks(tasks, calibration_task)
     stats = pd.concat(parts, ignore_index=True)
     lock = stats[stats["source"] == "lock"]
-    n_lock_lost = int(((lock["n_blocks"].to_numpy() & 1) != 0).sum())
+    n_lock_lost = int(((lock["flags"].to_numpy(np.int64) & FLAG_LOCK_LOSS) != 0).sum())
     points = _pool(stats)
     fit = fit_law(points)
-    model = (
-        fit["A_nm"] * 10.0 ** ((points["mag"] - 7.0) / fit["B"]) * points["tau_ms"] ** (-fit["C"])
-    )
+    model = WhiteLightLaw.from_record(fit).sigma_nm(points["mag"], points["tau_ms"])
     points = points.assign(model_nm=model, norm_resid=fit["residuals"])
     wall = time.perf_counter() - t0
     record = {
@@ -354,16 +357,27 @@ def run_calibration(
     return record
 
 
+def summary_line(rec: dict, out: str | Path) -> str:
+    """The two-line report of a calibration record written to ``out`` (both command lines)."""
+    out = Path(out)
+    return (
+        f"white-light law: A = {rec['A_nm']:.4f} ± {rec['A_err_nm']:.4f} nm, "
+        f"B = {rec['B']:.4f} ± {rec['B_err']:.4f}, C = {rec['C']:.4f} ± {rec['C_err']:.4f} "
+        f"(χ²/dof {rec['chi2_reduced']:.2f}) from {rec['n_observations']} observations in "
+        f"{rec['wall_s']:.0f} s\n  written to {out} and {out.with_suffix('.png')}"
+    )
+
+
 def plot_law(path: str | Path, points: pd.DataFrame, fit: dict) -> Path:
     """σ of the block means against τ per magnitude, with the fitted law (log-log)."""
     import matplotlib
+    from matplotlib.figure import Figure
 
-    matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
-
-    fig, (ax, ax2) = plt.subplots(1, 2, figsize=(11, 4.6), dpi=100)
+    law = WhiteLightLaw.from_record(fit)
+    fig = Figure(figsize=(11, 4.6), dpi=100)
+    ax, ax2 = fig.subplots(1, 2)
     mags = sorted(points["mag"].unique())
-    cmap = plt.get_cmap("viridis")
+    cmap = matplotlib.colormaps["viridis"]
     for i, mag in enumerate(mags):
         c = cmap(i / max(len(mags) - 1, 1))
         for kind, mk in (("science", "o"), ("guide", "s")):
@@ -373,8 +387,7 @@ def plot_law(path: str | Path, points: pd.DataFrame, fit: dict) -> Path:
             ax.errorbar(p["tau_ms"], p["sigma_nm"], yerr=p["sigma_err_nm"], fmt=mk, ms=4,
                         color=c, label=f"m={mag:g} {kind}")  # fmt: skip
         tt = np.geomspace(1, 2000, 50)
-        ax.plot(tt, fit["A_nm"] * 10 ** ((mag - 7) / fit["B"]) * tt ** (-fit["C"]), "-", color=c,
-                lw=0.8)  # fmt: skip
+        ax.plot(tt, law.sigma_nm(mag, tt), "-", color=c, lw=0.8)
     ax.set_xscale("log")
     ax.set_yscale("log")
     ax.set_xlabel("block length τ (ms)")
@@ -394,7 +407,7 @@ def plot_law(path: str | Path, points: pd.DataFrame, fit: dict) -> Path:
         ax2.errorbar(pick["mag"], pick["sigma_nm"] * scale, yerr=pick["sigma_err_nm"] * scale,
                      fmt="o", label=f"science, scaled to τ = {tau_ref} ms")  # fmt: skip
         mm = np.linspace(min(mags), max(mags), 50)
-        ax2.plot(mm, fit["A_nm"] * 10 ** ((mm - 7) / fit["B"]) * tau_ref ** (-fit["C"]), "-")
+        ax2.plot(mm, law.sigma_nm(mm, tau_ref), "-")
     ax2.set_yscale("log")
     ax2.set_xlabel("magnitude")
     ax2.set_ylabel("σ_wl (nm)")
@@ -403,5 +416,4 @@ def plot_law(path: str | Path, points: pd.DataFrame, fit: dict) -> Path:
     fig.tight_layout()
     path = Path(path)
     fig.savefig(path)
-    plt.close(fig)
     return path

@@ -50,6 +50,16 @@ class WhiteLightLaw:
     C: float
     source: str = ""
 
+    def sigma_nm(self, mag: np.ndarray, tau_ms: np.ndarray | float) -> np.ndarray:
+        """σ_wl in nanometres for magnitudes ``mag`` at block lengths ``tau_ms`` (broadcast)."""
+        mag = np.asarray(mag, dtype=np.float64)
+        return self.A_nm * 10.0 ** ((mag - 7.0) / self.B) * np.asarray(tau_ms) ** (-self.C)
+
+    @classmethod
+    def from_record(cls, rec: dict, source: str = "") -> WhiteLightLaw:
+        """The law of a calibration record or fit (keys ``A_nm``, ``B``, ``C``)."""
+        return cls(float(rec["A_nm"]), float(rec["B"]), float(rec["C"]), source)
+
     def sigma_m(self, mag: np.ndarray, tau_ms: float) -> np.ndarray:
         """σ_wl in metres for magnitudes ``mag`` at block length ``tau_ms``."""
         mag = np.asarray(mag, dtype=np.float64)
@@ -89,4 +99,4 @@ def load_law(path: str | Path | None = None) -> tuple[WhiteLightLaw, dict]:
                 f"calibration file {str(p)!r}: field {key!r} = {rec[key]!r} is malformed; "
                 f"expected {allowed}"
             )
-    return WhiteLightLaw(float(rec["A_nm"]), float(rec["B"]), float(rec["C"]), str(p)), rec
+    return WhiteLightLaw.from_record(rec, str(p)), rec

@@ -13,7 +13,6 @@ each file is written under a temporary name and renamed into place at the end.
 
 from __future__ import annotations
 
-import os
 import resource
 import time
 from pathlib import Path
@@ -139,10 +138,6 @@ def _ecsv_table(df: pd.DataFrame, meta: dict):
     return t
 
 
-def _tmp_name(path: Path) -> Path:
-    return path.with_name(f".{path.name}.{os.getpid()}.tmp")
-
-
 def run_gridfit(
     out_dir,
     schedule_dir,
@@ -192,6 +187,8 @@ def run_gridfit(
         code_version,
         command_line,
         provenance,
+        replace_durably,
+        temp_path,
         write_json_atomic,
         write_parquet,
         write_text_atomic,
@@ -285,7 +282,7 @@ def run_gridfit(
     if tiles_true is not None:
         names += ["delays_synthetic.parquet", "tiles_true.parquet"]
     final = {n: out / n for n in names}
-    tmp = {n: _tmp_name(p) for n, p in final.items()}
+    tmp = {n: temp_path(p) for n, p in final.items()}
     out.mkdir(parents=True, exist_ok=True)
     try:
         write_parquet(
@@ -331,7 +328,7 @@ def run_gridfit(
         )
         write_json_atomic(tmp["summary.json"], summary)
         for n in names:
-            os.replace(tmp[n], final[n])
+            replace_durably(tmp[n], final[n])
     finally:
         for p in tmp.values():
             if p.exists():

@@ -215,7 +215,7 @@ def demo(
     from gridfit.app import run_gridfit
     from studies.mission import run_mission
     from studies.plots import plot_sky
-    from studies.study import run_study
+    from studies.registry import run_study
 
     cfg, seed = resolve(config, seed)
     t0 = time.perf_counter()
@@ -286,8 +286,8 @@ def study(
     ] = None,
 ):
     """Run a study of SPEC 15: results table (Parquet + CSV), summary.json and plots."""
+    from studies.registry import run_study
     from studies.runner import RunDirError
-    from studies.study import run_study
 
     t0 = time.perf_counter()
     try:
@@ -301,19 +301,6 @@ def study(
         f"  written to {out}/ "
         + ", ".join(sorted(Path(p).name for p in s.get("outputs", {}).values()))
     )
-
-
-def runner_map(run_dir: Path, fingerprint: dict, scheduler, workers, desc: str):
-    """A ``map_tasks(tasks, func)`` over the parallel, resumable runner (for calibrate)."""
-    from studies.runner import TaskSpec, collect, run_tasks
-
-    def map_tasks(tasks, func):
-        specs = [TaskSpec(task_id=t["task_id"], kind=t["kind"], params=t["params"]) for t in tasks]
-        run_tasks(run_dir, specs, func, fingerprint=fingerprint, scheduler=scheduler,
-                  n_workers=workers, desc=desc, overwrite=True)  # fmt: skip
-        return [collect(run_dir)]
-
-    return map_tasks
 
 
 @app.command()
@@ -350,8 +337,9 @@ def calibrate(
         shown["file"] = str(file or DEFAULT_CALIBRATION)
         typer.echo(_json.dumps(shown, indent=2))
         return
-    from calibrate.core import run_calibration
+    from calibrate.core import run_calibration, summary_line
     from fullsim.mission.io import code_version, command_line
+    from studies.runner import runner_map
 
     cfg, seed = resolve(config, seed)
     try:
@@ -371,12 +359,7 @@ def calibrate(
         )  # fmt: skip
     except ValueError as exc:
         fail(str(exc))
-    typer.echo(
-        f"white-light law: A = {rec['A_nm']:.4f} ± {rec['A_err_nm']:.4f} nm, "
-        f"B = {rec['B']:.4f} ± {rec['B_err']:.4f}, C = {rec['C']:.4f} ± {rec['C_err']:.4f} "
-        f"(χ²/dof {rec['chi2_reduced']:.2f}) from {rec['n_observations']} observations in "
-        f"{rec['wall_s']:.0f} s\n  written to {out} and {out.with_suffix('.png')}"
-    )
+    typer.echo(summary_line(rec, out))
 
 
 def main() -> None:

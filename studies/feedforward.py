@@ -39,14 +39,14 @@ import numpy as np
 import pandas as pd
 
 from fullsim.mission.config import Config
-from studies.mission import tile_starts
-from studies.study import (
+from studies.common import (
     check_options,
     ensure_schedule,
     write_resolved_config,
     write_results,
     write_summary,
 )
+from studies.mission import tile_starts
 
 __all__ = ["DEFAULTS", "pick_observation", "run_feedforward"]
 

@@ -7,12 +7,9 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import matplotlib
-
-matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 import pandas as pd  # noqa: E402
+from matplotlib.figure import Figure
 
 __all__ = ["plot_sky", "wrap_lon"]
 
@@ -48,7 +45,7 @@ def plot_sky(
     ]
     f_lon = np.arctan2(fields[:, 1], fields[:, 0])
     f_lat = np.arcsin(np.clip(fields[:, 2], -1, 1))
-    fig = plt.figure(figsize=(10, 5.6), dpi=100)
+    fig = Figure(figsize=(10, 5.6), dpi=100)
     ax = fig.add_subplot(111, projection="mollweide")
     ax.scatter(wrap_lon(f_lon), f_lat, s=6, marker="+", c="0.6", lw=0.6, label="field centres")
     sc = ax.scatter(
@@ -68,5 +65,4 @@ def plot_sky(
     ax.legend(loc="lower right", fontsize=7, markerscale=2)
     path = Path(path)
     fig.savefig(path)
-    plt.close(fig)
     return path

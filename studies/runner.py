@@ -71,14 +71,17 @@ import uuid
 from collections.abc import Callable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, BinaryIO
+from typing import Any
 
 import pandas as pd
 import pyarrow as pa
 import pyarrow.parquet as pq
 from distributed.diagnostics.plugin import WorkerPlugin
 
+from fullsim.mission.io import TMP_SUFFIX, atomic_write
+
 __all__ = [
+    "runner_map",
     "CONFIG_NAME",
     "MANIFEST_NAME",
     "PARTS_DIR",
@@ -118,7 +121,6 @@ THREAD_ENV_VARS = (
     "NUMEXPR_NUM_THREADS",
 )
 _LOCK_NAME = ".runner.lock"
-_TMP_SUFFIX = ".tmp"
 
 logger = logging.getLogger(__name__)
 
@@ -303,42 +305,8 @@ class RunResult:
 # Atomic files and Parquet
 
 
-def _fsync_dir(path: Path) -> None:
-    # The rename itself is only durable once the directory entry is on disk.
-    try:
-        fd = os.open(path, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
-
-
-def _tmp_name(path: Path) -> Path:
-    return path.parent / f".{path.name}.{uuid.uuid4().hex}{_TMP_SUFFIX}"
-
-
-def _atomic_write(path: Path, write: Callable[[BinaryIO], None]) -> None:
-    """Write ``path`` through a temporary file in the same directory and ``os.replace``."""
-    tmp = _tmp_name(path)
-    try:
-        with open(tmp, "xb") as f:
-            write(f)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        with contextlib.suppress(FileNotFoundError):
-            tmp.unlink()
-        raise
-    _fsync_dir(path.parent)
-
-
 def _atomic_write_bytes(path: Path, data: bytes) -> None:
-    _atomic_write(path, lambda f: f.write(data))
+    atomic_write(path, lambda f: f.write(data))
 
 
 def _arrow_table(df: pd.DataFrame, extra: Mapping[bytes, bytes]) -> pa.Table:
@@ -658,10 +626,10 @@ def _part_reason(
 
 def _remove_stale(run_dir: Path, keep_ids: set[int]) -> None:
     """Delete temporary files left by a killed run and part files that are not kept."""
-    for tmp in run_dir.glob(f".*{_TMP_SUFFIX}"):
+    for tmp in run_dir.glob(f".*{TMP_SUFFIX}"):
         tmp.unlink(missing_ok=True)
     parts = run_dir / PARTS_DIR
-    for tmp in parts.glob(f".*{_TMP_SUFFIX}"):
+    for tmp in parts.glob(f".*{TMP_SUFFIX}"):
         tmp.unlink(missing_ok=True)
     for part in parts.glob("part-*.parquet"):
         stem = part.stem.removeprefix("part-")
@@ -990,6 +958,24 @@ def _run_on_dask(
 
 # --------------------------------------------------------------------------------------------
 # Reading back
+
+
+def runner_map(run_dir: Path, fingerprint: dict, scheduler, workers, desc: str):
+    """A ``map_tasks(tasks, func)`` over the parallel, resumable runner.
+
+    For callers below the studies layer that take their task map as an argument (the
+    calibration, :func:`calibrate.core.run_calibration`): ``tasks`` are dicts with ``task_id``,
+    ``kind`` and ``params``; the tasks run in ``run_dir`` (resumable) and the collected table
+    is returned as a one-element list.
+    """
+
+    def map_tasks(tasks, func):
+        specs = [TaskSpec(task_id=t["task_id"], kind=t["kind"], params=t["params"]) for t in tasks]
+        run_tasks(run_dir, specs, func, fingerprint=fingerprint, scheduler=scheduler,
+                  n_workers=workers, desc=desc, overwrite=True)  # fmt: skip
+        return [collect(run_dir)]
+
+    return map_tasks
 
 
 def collect(run_dir: str | Path) -> pd.DataFrame:

@@ -15,8 +15,8 @@ science delay-line metrology (``BatchSetup.line_offset``); the delay lines are s
 feed-forward from the expected and guide delays, never from the science metrology, so the
 regularised delay of every readout, and the reported delay, gain exactly that constant and
 nothing else changes.  Each seed is therefore simulated once with σ_u = 0, and each sweep
-point adds :func:`uncalibrated_term_m` to ``delay_m`` (:func:`add_uncalibrated`) before its
-grid fit.  ``tests/test_studies.py`` checks that this equals a direct run with the error
+point adds :func:`fullsim.whpert.uncalibrated_error_m` to ``delay_m`` (:func:`add_uncalibrated`)
+before its grid fit.  ``tests/test_studies.py`` checks that this equals a direct run with the error
 configured to < 1 pm, both forms, both fidelities.  The σ_u = 0 point is one grid fit shared by
 the two forms.
 
@@ -63,7 +63,6 @@ runs are refused (``overwrite = true`` discards them).
 
 from __future__ import annotations
 
-import functools
 import json
 import math
 import time
@@ -74,8 +73,8 @@ import numpy as np
 import pandas as pd
 
 from fullsim.mission.config import Config, config_from_dict, dump_config
-from studies.runner import TaskSpec, collect, run_tasks, sha256_file
-from studies.study import (
+from fullsim.whpert import uncalibrated_error_m
+from studies.common import (
     check_options,
     ensure_schedule,
     json_clean,
@@ -83,11 +82,11 @@ from studies.study import (
     write_results,
     write_summary,
 )
+from studies.runner import TaskSpec, collect, run_tasks, sha256_file
 
 __all__ = [
     "DEFAULTS",
     "FORMS",
-    "uncalibrated_term_m",
     "add_uncalibrated",
     "tile_fit_residuals",
     "catalog_law",
@@ -107,8 +106,6 @@ DEFAULTS: dict[str, Any] = {
     "overwrite": False,
     "check": {"enabled": True, "sigma_u_nm": 1.5, "batch": 64, "config": {}},
 }
-# Observations per evaluation of the random field: its features make a [chunk, 512] array.
-_FIELD_CHUNK = 16384
 # Catalog-error columns copied from a grid fit's summary into the results table.
 _ERR_KEYS = (
     "err_pos_uas",
@@ -130,53 +127,6 @@ def _with_uncal(cfg: Config, form: str, sigma_m: float) -> Config:
     return cfg.with_overrides(
         errors={"uncalibrated_form": form, "uncalibrated_sigma_m": float(sigma_m)}
     )
-
-
-@functools.lru_cache(maxsize=4)
-def _random_field(seed: int, corr_length: float):
-    """The mission's random field g (building one costs seconds: kept per process)."""
-    from fullsim.whpert import RandomField
-
-    return RandomField(seed, corr_length)
-
-
-def uncalibrated_term_m(
-    cfg: Config, seed: int, offset_az: np.ndarray, offset_el: np.ndarray
-) -> np.ndarray:
-    """The field-dependent science delay-line error of each observation (SPEC 15.1), metres.
-
-    The same quantity as :func:`fullsim.whpert.uncalibrated_error_m` (cubic: σ_u (δφ³ + δθ³);
-    random: σ_u g(δφ, δθ) with the mission's field from the stream ``uncalibrated.field`` of
-    ``seed``), evaluated in chunks with the field built once per process, so that it serves
-    a whole mission at once.
-
-    Parameters
-    ----------
-    cfg : Config
-        Configuration; ``errors.uncalibrated_form``, ``uncalibrated_sigma_m`` and
-        ``uncalibrated_corr_length`` are read.
-    seed : int
-        Simulator seed (the random field is drawn from it).
-    offset_az, offset_el : ndarray[N]
-        Normalised body-frame field offsets of the science stars (schedule columns).
-
-    Returns
-    -------
-    ndarray[N]
-        The error, metres.
-    """
-    e = cfg.errors
-    x = np.asarray(offset_az, dtype=np.float64)
-    y = np.asarray(offset_el, dtype=np.float64)
-    if e.uncalibrated_form == "none" or e.uncalibrated_sigma_m == 0.0:
-        return np.zeros(len(x))
-    if e.uncalibrated_form == "cubic":
-        return e.uncalibrated_sigma_m * (x**3 + y**3)
-    field = _random_field(int(seed), float(e.uncalibrated_corr_length))
-    out = np.empty(len(x))
-    for a in range(0, len(x), _FIELD_CHUNK):
-        out[a : a + _FIELD_CHUNK] = field(x[a : a + _FIELD_CHUNK], y[a : a + _FIELD_CHUNK])
-    return e.uncalibrated_sigma_m * out
 
 
 def tile_fit_residuals(
@@ -252,7 +202,7 @@ def add_uncalibrated(
     pos = pd.Index(obs_true["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
     if (pos < 0).any():
         raise ValueError("the delay table holds observations that are not in the schedule")
-    term = uncalibrated_term_m(
+    term = uncalibrated_error_m(
         cfg, seed, obs_true["offset_az"].to_numpy()[pos], obs_true["offset_el"].to_numpy()[pos]
     )
     out = delays.copy()

@@ -45,7 +45,7 @@ import torch
 
 from fullsim.mission.config import Config
 from fullsim.mission.rng import stream
-from studies.study import check_options, write_resolved_config, write_results, write_summary
+from studies.common import check_options, write_resolved_config, write_results, write_summary
 
 __all__ = ["DEFAULTS", "bias_table", "run_wl_bias"]
 

@@ -1,5 +1,5 @@
-"""Tests of the SPEC 15 studies (studies/study.py, uncalibrated.py, wl_bias.py, feedforward.py,
-study_plots.py).
+"""Tests of the SPEC 15 studies (studies/registry.py, common.py, uncalibrated.py, wl_bias.py,
+feedforward.py, study_plots.py).
 
 Evidence used:
 - the linear reuse of one σ_u = 0 simulation is checked against direct simulator runs with the
@@ -29,7 +29,8 @@ from PIL import Image
 
 from fullsim.mission.config import load_config
 from studies import study_plots
-from studies.study import STUDIES, load_study_config, parse_option, run_study
+from studies.common import load_study_config, parse_option
+from studies.registry import STUDIES, run_study
 from studies.uncalibrated import (
     add_uncalibrated,
     catalog_law,

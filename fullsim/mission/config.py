@@ -269,18 +269,22 @@ def config_from_dict(data: dict[str, Any]) -> Config:
         raise ConfigError("invalid configuration: " + "; ".join(lines)) from None
 
 
-def load_config(path: str | Path | None) -> Config:
-    """Read and validate a TOML run file (``None`` gives the SPEC defaults)."""
-    if path is None:
-        return Config()
+def read_toml(path: str | Path) -> dict[str, Any]:
+    """The tables of a TOML file; :class:`ConfigError` (one line) if missing or invalid."""
     p = Path(path)
     if not p.is_file():
         raise ConfigError(f"configuration file {str(p)!r} does not exist")
     try:
-        data = tomllib.loads(p.read_text())
+        return tomllib.loads(p.read_text())
     except tomllib.TOMLDecodeError as exc:
         raise ConfigError(f"configuration file {str(p)!r} is not valid TOML: {exc}") from None
-    return config_from_dict(data)
+
+
+def load_config(path: str | Path | None) -> Config:
+    """Read and validate a TOML run file (``None`` gives the defaults of docs/model.md)."""
+    if path is None:
+        return Config()
+    return config_from_dict(read_toml(path))
 
 
 def _toml_value(v: Any) -> str:

@@ -10,14 +10,16 @@ byte-identical files; creation times go into ``summary.json``.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import os
 import subprocess
 import sys
-import tempfile
+import uuid
+from collections.abc import Callable
 from importlib import metadata
 from pathlib import Path
-from typing import Any
+from typing import Any, BinaryIO
 
 import pandas as pd
 import pyarrow as pa
@@ -32,6 +34,11 @@ __all__ = [
     "read_parquet",
     "read_provenance",
     "write_text_atomic",
+    "atomic_write",
+    "temp_path",
+    "replace_durably",
+    "fsync_dir",
+    "TMP_SUFFIX",
     "write_json_atomic",
 ]
 
@@ -86,38 +93,67 @@ def provenance(cfg: Config, seed: int, stage: str, **extra: Any) -> dict[str, An
     return rec
 
 
-def _atomic_target(path: Path) -> tuple[int, str]:
-    path.parent.mkdir(parents=True, exist_ok=True)
-    return tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+#: Suffix of the temporary files of :func:`atomic_write` (``.<name>.<random>.tmp`` beside the
+#: target), so that a folder's leftovers of an interrupted write can be found and removed.
+TMP_SUFFIX = ".tmp"
 
 
-def _finish(tmp: str, path: Path) -> None:
-    with open(tmp, "rb+") as fh:
-        os.fsync(fh.fileno())
-    # mkstemp creates 0600; outputs are ordinary files readable as the umask allows.
-    umask = os.umask(0)
-    os.umask(umask)
-    os.chmod(tmp, 0o666 & ~umask)
+def temp_path(path: str | Path) -> Path:
+    """A fresh temporary name beside ``path`` (same folder, so a rename is atomic)."""
+    path = Path(path)
+    return path.parent / f".{path.name}.{uuid.uuid4().hex}{TMP_SUFFIX}"
+
+
+def fsync_dir(path: str | Path) -> None:
+    """Flush a folder's entries to disk (a rename is durable only once its folder is)."""
+    try:
+        fd = os.open(path, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+def replace_durably(tmp: str | Path, path: str | Path) -> None:
+    """Rename a finished temporary file onto ``path`` and flush the folder."""
     os.replace(tmp, path)
+    fsync_dir(Path(path).parent)
+
+
+def atomic_write(path: str | Path, write: Callable[[BinaryIO], Any]) -> Path:
+    """Write ``path`` atomically: the one writer of every SIMsim output file.
+
+    ``write(f)`` fills a temporary file in the same folder (opened ``xb``, so permissions follow
+    the umask); it is flushed and fsynced, renamed onto ``path`` and the folder is fsynced.
+    On any error the temporary file is removed and ``path`` is untouched.
+    """
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = temp_path(path)
+    try:
+        with open(tmp, "xb") as f:
+            write(f)
+            f.flush()
+            os.fsync(f.fileno())
+        replace_durably(tmp, path)
+    except BaseException:
+        with contextlib.suppress(FileNotFoundError):
+            tmp.unlink()
+        raise
+    return path
 
 
 def write_parquet(df: pd.DataFrame, path: str | Path, meta: dict[str, Any]) -> Path:
     """Write ``df`` to Parquet atomically with ``meta`` as JSON under the ``simsim`` key."""
-    path = Path(path)
     table = pa.Table.from_pandas(df, preserve_index=False)
     schema_meta = dict(table.schema.metadata or {})
     schema_meta[_META_KEY] = json.dumps(meta, sort_keys=True).encode("utf-8")
     table = table.replace_schema_metadata(schema_meta)
-    fd, tmp = _atomic_target(path)
-    os.close(fd)
-    try:
-        pq.write_table(table, tmp, compression="zstd")
-        _finish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    return atomic_write(path, lambda f: pq.write_table(table, f, compression="zstd"))
 
 
 def read_provenance(path: str | Path) -> dict[str, Any]:
@@ -134,18 +170,9 @@ def read_parquet(path: str | Path, columns: list[str] | None = None) -> pd.DataF
 
 
 def write_text_atomic(path: str | Path, text: str) -> Path:
-    """Write a text file atomically."""
-    path = Path(path)
-    fd, tmp = _atomic_target(path)
-    try:
-        with os.fdopen(fd, "w") as fh:
-            fh.write(text)
-        _finish(tmp, path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-    return path
+    """Write a UTF-8 text file atomically."""
+    data = text.encode("utf-8")
+    return atomic_write(path, lambda f: f.write(data))
 
 
 def write_json_atomic(path: str | Path, obj: Any) -> Path:

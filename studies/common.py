@@ -1,29 +1,10 @@
-"""The studies of SPEC 15 (``simsim study NAME``): one entry point and the files they share.
+"""What every study shares: study files and options, results, summaries and schedule folders.
 
-In: a study name, a resolved configuration (or a study TOML file: an ordinary run file plus an
-optional ``[study]`` table of study options), an output directory, a seed, where to run (Dask
-scheduler address, workers) and study options.  Out, in the output directory, for every study:
-a results table (``results.parquet`` and ``results.csv``), ``summary.json``, PNG plots and the
-resolved configuration ``config.toml``; each study's module lists its own further files.
-
-Studies (``STUDIES``):
-
-- ``uncalibrated-delay`` (SPEC 15.1): :mod:`studies.uncalibrated`;
-- ``white-light-bias`` (SPEC 15.2): :mod:`studies.wl_bias`;
-- ``feed-forward`` (SPEC 15.3): :mod:`studies.feedforward`;
-- ``calibration`` (SPEC 14): the white-light law of the calibration file in use, plotted.
-
-A study TOML file keeps the physical configuration (validated by
-:mod:`fullsim.mission.config`, every key known) apart from the study's own options, which live
-under ``[study]`` and are validated by the study (unknown options are refused with the list
-of allowed ones).  Options passed as keyword arguments override those of the file.
-
-Command line (``simsim study NAME --config FILE --out DIR [--seed N] [--scheduler ADDR]
-[--workers N] [--option KEY=VALUE ...]``): pass the file's path as ``cfg`` so that its
-``[study]`` table is read, and each ``--option`` through :func:`parse_option`::
-
-    run_study(name, config_path, out, seed, scheduler=scheduler, n_workers=workers,
-              **dict(parse_option(o) for o in options))
+In: study TOML files (an ordinary run file plus an optional ``[study]`` table of study options),
+``KEY=VALUE`` options from the command line, result tables, summaries.  Out: validated options
+(unknown ones refused, named with the allowed ones), ``results.parquet``/``.csv`` with
+provenance, ``summary.json``, the resolved ``config.toml`` and schedule directories (made once
+and reused).  The studies import this module; it imports none of them.
 """
 
 from __future__ import annotations
@@ -38,23 +19,20 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, load_config
+from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, read_toml
 
 __all__ = [
-    "STUDIES",
+    "RESULTS_NAME",
     "load_study_config",
     "parse_option",
-    "run_study",
+    "merge_options",
     "check_options",
+    "json_clean",
     "write_results",
     "write_summary",
     "write_resolved_config",
-    "json_clean",
     "ensure_schedule",
-    "study_calibration",
 ]
-
-STUDIES = ("uncalibrated-delay", "white-light-bias", "feed-forward", "calibration")
 
 #: Name of the results table (``.parquet`` and ``.csv``) every study writes.
 RESULTS_NAME = "results"
@@ -81,14 +59,9 @@ def load_study_config(path: str | Path | None) -> tuple[Config, dict[str, Any]]:
         Missing or invalid file, or an invalid configuration key (named).
     """
     if path is None:
-        return load_config(None), {}
+        return Config(), {}
     p = Path(path)
-    if not p.is_file():
-        raise ConfigError(f"configuration file {str(p)!r} does not exist")
-    try:
-        data = tomllib.loads(p.read_text())
-    except tomllib.TOMLDecodeError as exc:
-        raise ConfigError(f"configuration file {str(p)!r} is not valid TOML: {exc}") from None
+    data = read_toml(p)
     options = data.pop("study", {})
     if not isinstance(options, dict):
         raise ConfigError(f"{str(p)!r}: 'study' must be a table of study options")
@@ -114,7 +87,7 @@ def parse_option(text: str) -> tuple[str, Any]:
     return key, value
 
 
-def _merge_options(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
+def merge_options(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[str, Any]:
     """``base`` updated by ``extra``; dotted keys (``check.enabled``) reach nested tables."""
     out = {k: (dict(v) if isinstance(v, Mapping) else v) for k, v in base.items()}
     for key, value in extra.items():
@@ -129,7 +102,7 @@ def _merge_options(base: Mapping[str, Any], extra: Mapping[str, Any]) -> dict[st
                 node[part] = nxt
             node = nxt
         if isinstance(value, Mapping) and isinstance(node.get(parts[-1]), dict):
-            node[parts[-1]] = _merge_options(node[parts[-1]], value)
+            node[parts[-1]] = merge_options(node[parts[-1]], value)
         else:
             node[parts[-1]] = value
     return out
@@ -272,128 +245,3 @@ def ensure_schedule(cfg: Config, seed: int, sched_dir: str | Path) -> tuple[Path
     # Written last: its presence with the right text marks a complete schedule directory.
     write_text_atomic(cfg_path, text)
     return d, summary
-
-
-def study_calibration(
-    cfg: Config,
-    out_dir: str | Path,
-    seed: int,
-    scheduler: Any = None,
-    n_workers: int | None = None,
-    progress: bool = True,
-    **options: Any,
-) -> dict[str, Any]:
-    """The ``calibration`` study: plot the white-light law of the calibration file in use.
-
-    Reads ``fastsim.calibration_file`` (default: the shipped file) with
-    :func:`fastsim.law.load_law`, writes its data points as the results table,
-    ``white_light_law.png`` (block-mean σ against τ per magnitude with the fitted law, by
-    :func:`calibrate.core.plot_law`), ``summary.json`` (A, B, C with uncertainties, χ², the
-    file's provenance) and ``config.toml``.  Options: ``calibration_file`` (overrides the
-    configuration's).
-    """
-    from calibrate.core import plot_law
-    from fastsim.law import load_law
-
-    t0 = time.perf_counter()
-    opts = check_options("calibration", options, {"calibration_file": ""})
-    path = opts["calibration_file"] or cfg.fastsim.calibration_file or None
-    law, rec = load_law(path)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
-    points = pd.DataFrame(rec["data"])
-    files = write_results(out, points, cfg, seed, "study.calibration", source=law.source)
-    plot = plot_law(out / "white_light_law.png", points, rec)
-    files["white_light_law.png"] = str(plot)
-    files["config.toml"] = write_resolved_config(out, cfg)
-    keys = ("A_nm", "A_err_nm", "B", "B_err", "C", "C_err", "chi2", "dof", "chi2_reduced")
-    summary = {
-        "study": "calibration",
-        "law": rec.get("law", "sigma_wl = A 10^((m-7)/B) (tau/1 ms)^-C nm"),
-        "calibration_file": law.source,
-        **{k: rec.get(k) for k in keys},
-        "n_observations": rec.get("n_observations"),
-        "calibration_seed": rec.get("seed"),
-        "calibration_command": rec.get("command"),
-        "calibration_code_version": rec.get("code_version"),
-        "calibration_created": rec.get("created"),
-        "n_points": len(points),
-        "seed": seed,
-        "wall_s": time.perf_counter() - t0,
-        "outputs": files,
-    }
-    return write_summary(out, summary)
-
-
-def run_study(
-    name: str,
-    cfg: Config | str | Path | None,
-    out_dir: str | Path,
-    seed: int | None = None,
-    scheduler: Any = None,
-    n_workers: int | None = None,
-    progress: bool = True,
-    **options: Any,
-) -> dict[str, Any]:
-    """Run one study of SPEC 15 and write its outputs in ``out_dir``.
-
-    Parameters
-    ----------
-    name : str
-        One of :data:`STUDIES`.
-    cfg : Config, path or None
-        The resolved configuration, or a study TOML file (its ``[study]`` table gives
-        options), or None for the SPEC defaults.
-    out_dir : str or Path
-        Output directory (created).  Rerunning the same command in it resumes: finished
-        simulator batches and sweep points are reused.
-    seed : int, optional
-        Run seed (default ``run.seed`` of the configuration).
-    scheduler : None, "synchronous", address or distributed.Client
-        Where the parallel work runs (see :func:`studies.runner.run_tasks`): default an
-        embedded loopback ``LocalCluster``.
-    n_workers : int, optional
-        Workers of the embedded cluster (default: one per usable core).
-    progress : bool
-        Progress bars.
-    **options
-        Study options (see each study's module); dotted keys reach nested tables
-        (``**{"check.enabled": False}``).  They override the file's ``[study]`` table.
-
-    Returns
-    -------
-    dict
-        The summary written to ``summary.json``, with ``outputs`` ({file: path}).
-
-    Raises
-    ------
-    ValueError
-        Unknown study or option, or invalid option values (before anything is written).
-    ConfigError
-        Invalid configuration.
-    """
-    if name not in STUDIES:
-        raise ValueError(f"unknown study {name!r}; allowed: {', '.join(STUDIES)}")
-    file_options: dict[str, Any] = {}
-    if cfg is None or isinstance(cfg, (str, Path)):
-        cfg, file_options = load_study_config(cfg)
-    elif not isinstance(cfg, Config):
-        raise TypeError(f"cfg must be a Config or a path, got {type(cfg).__name__}")
-    opts = _merge_options(file_options, options)
-    seed = cfg.run.seed if seed is None else int(seed)
-    if seed != cfg.run.seed:
-        cfg = cfg.with_overrides(run={"seed": seed})
-    common = dict(scheduler=scheduler, n_workers=n_workers, progress=progress)
-    if name == "uncalibrated-delay":
-        from studies.uncalibrated import run_uncalibrated
-
-        return run_uncalibrated(cfg, out_dir, seed, **common, **opts)
-    if name == "white-light-bias":
-        from studies.wl_bias import run_wl_bias
-
-        return run_wl_bias(cfg, out_dir, seed, **common, **opts)
-    if name == "feed-forward":
-        from studies.feedforward import run_feedforward
-
-        return run_feedforward(cfg, out_dir, seed, **common, **opts)
-    return study_calibration(cfg, out_dir, seed, **common, **opts)
