@@ -318,7 +318,9 @@ def run_calibration(
         for k, a in enumerate(range(0, n_obs, batch))
     ]
     if map_tasks is None:
-        parts = [calibration_task(t) for t in tasks]
+        from tqdm import tqdm
+
+        parts = [calibration_task(t) for t in tqdm(tasks, desc="calibration batches", unit="task")]
     else:
         parts = map_tasks(tasks, calibration_task)
     stats = pd.concat(parts, ignore_index=True)

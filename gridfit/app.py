@@ -21,10 +21,9 @@ import numpy as np
 import pandas as pd
 
 from fullsim.mission.config import Config, dump_config, load_config
-from fullsim.mission.sky import UAS_RAD, catalog_params
 from gridfit.export import ecliptic_to_icrs
-from gridfit.score import score
-from gridfit.solver import BASELINE_OPTIONS, GridSolution, solve
+from gridfit.score import catalog_table
+from gridfit.solver import BASELINE_OPTIONS, solve
 from gridfit.synthetic import synthetic_delays
 
 __all__ = ["run_gridfit", "SUMMARY_KEYS"]
@@ -77,25 +76,6 @@ def _read_delays(path: Path) -> pd.DataFrame:
         raise ValueError(
             f"delay file {str(path)!r} is not a readable Parquet table: {exc}"
         ) from None
-
-
-def _catalog_table(sol: GridSolution, cat_true: pd.DataFrame, cat_ap: pd.DataFrame):
-    """Estimated catalog with formal errors and errors against the truth."""
-    truth = catalog_params(cat_true.set_index("star_id").loc[sol.star_id].reset_index())
-    sc = score(sol.params, truth, sol.formal_errors)
-    df = sol.catalog_frame(cat_ap)
-    err = sc.pop("errors") / UAS_RAD
-    for k, col in enumerate(
-        [
-            "err_lon_uas",
-            "err_lat_uas",
-            "err_pm_lon_uas_per_yr",
-            "err_pm_lat_uas_per_yr",
-            "err_plx_uas",
-        ]
-    ):
-        df[col] = err[:, k]
-    return df, sc
 
 
 def _ecsv_table(df: pd.DataFrame, meta: dict):
@@ -241,7 +221,7 @@ def run_gridfit(
         max_iterations=g.max_iterations,
         progress=progress,
     )
-    cat_df, sc = _catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    cat_df, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
     tiles_df = sol.tiles_frame()
 
     summary = {

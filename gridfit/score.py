@@ -18,10 +18,27 @@ removing 3 of 2N degrees of freedom lowers its expectation by a negligible 3/(4N
 from __future__ import annotations
 
 import numpy as np
+import pandas as pd
 
-from fullsim.mission.sky import UAS_RAD, east_north, unit_vector
+from fullsim.mission.sky import UAS_RAD, catalog_params, east_north, unit_vector
 
-__all__ = ["star_errors", "fit_rotation_spin", "score", "apply_frame_rotation", "rotation_matrix"]
+__all__ = [
+    "star_errors",
+    "fit_rotation_spin",
+    "score",
+    "catalog_table",
+    "apply_frame_rotation",
+    "rotation_matrix",
+]
+
+#: Per-star error columns of :func:`catalog_table`, in the order of :func:`star_errors`.
+ERROR_COLUMNS = (
+    "err_lon_uas",
+    "err_lat_uas",
+    "err_pm_lon_uas_per_yr",
+    "err_pm_lat_uas_per_yr",
+    "err_plx_uas",
+)
 
 
 def star_errors(est: np.ndarray, truth: np.ndarray) -> np.ndarray:
@@ -167,3 +184,30 @@ def apply_frame_rotation(
     out[:, 2] = np.sum(v2 * p2, axis=1)
     out[:, 3] = np.sum(v2 * q2, axis=1)
     return out
+
+
+def catalog_table(sol, cat_true: pd.DataFrame, cat_ap: pd.DataFrame) -> tuple[pd.DataFrame, dict]:
+    """The estimated catalog of a grid solution with its errors against the truth, and the score.
+
+    Parameters
+    ----------
+    sol : gridfit.GridSolution
+        The solution (its ``star_id``, ``params``, ``formal_errors`` and ``catalog_frame``).
+    cat_true, cat_ap : DataFrame
+        True and a-priori catalog tables (docs/schemas.md).
+
+    Returns
+    -------
+    table : DataFrame
+        :meth:`GridSolution.catalog_frame` plus the per-star errors :data:`ERROR_COLUMNS`
+        (µas, µas/yr) after the frame rotation and spin are removed.
+    score : dict
+        :func:`score` without its ``errors`` array.
+    """
+    truth = catalog_params(cat_true.set_index("star_id").loc[sol.star_id].reset_index())
+    sc = score(sol.params, truth, sol.formal_errors)
+    df = sol.catalog_frame(cat_ap)
+    err = sc.pop("errors") / UAS_RAD
+    for k, col in enumerate(ERROR_COLUMNS):
+        df[col] = err[:, k]
+    return df, sc

@@ -462,6 +462,75 @@ def solve(
         )
 
 
+@dataclass
+class _Problem:
+    """What one grid solution reads and never changes (internal).
+
+    Observations are the usable ones of tiles with more observations than tile parameters,
+    in delay-file order; stars in the network's band order; tiles sorted by id.
+    """
+
+    d: pd.DataFrame  # the fitted rows of the delay table
+    t_ref_s: float
+    n_tp: int  # parameters per tile (3, or 4 with a per-tile length)
+    has_global: bool  # one global baseline-length parameter
+    small: np.ndarray  # tile ids left out (too few observations)
+    n_flagged: int
+    tile_ids: np.ndarray  # [n_t]
+    tile_obs: np.ndarray  # [n_obs] tile index of each observation
+    star_ids: np.ndarray  # [n_s]
+    star_n_obs: np.ndarray  # [n_s]
+    net: _Network
+    t_obs: np.ndarray  # [n_obs] s
+    delay_obs: np.ndarray  # [n_obs] m
+    w_obs: np.ndarray  # [n_obs] 1/σ, 1/m
+    length0: np.ndarray  # [n_t] design baseline length, m
+    p_ap: np.ndarray  # [n_s, 5] a-priori parameters
+    cos_ap: np.ndarray  # [n_s]
+    axes0: tuple  # scheduled tile axes (x, y, z), each [n_t, 3]
+    patch: np.ndarray  # [5 n_s] bool: parameters of the first block (gauge patch)
+    chunk_pairs: int
+    progress: bool
+
+    @property
+    def n_s(self) -> int:
+        return len(self.star_ids)
+
+    @property
+    def n_t(self) -> int:
+        return len(self.tile_ids)
+
+    @property
+    def n_obs(self) -> int:
+        return len(self.d)
+
+    @property
+    def n_x(self) -> int:
+        return 5 * self.n_s
+
+
+@dataclass
+class _State:
+    """The solution being iterated (internal): star parameters and tile parameters."""
+
+    params: np.ndarray  # [n_s, 5]
+    rot: np.ndarray  # [n_t, 2] rad
+    offset: np.ndarray  # [n_t] m
+    length: np.ndarray  # [n_t] m
+    g_length: float = 0.0  # global length correction, m ("global" option)
+
+
+@dataclass
+class _Step:
+    """One Gauss–Newton step's solution of the reduced, bordered system (internal)."""
+
+    dxs: np.ndarray  # [n_s, 5] star updates
+    dy: np.ndarray  # [n_t, n_tp] tile updates
+    dg: float  # global length update, m
+    fac: BlockTridiagonalCholesky
+    border: dict  # the bordered system, reused by the formal errors and diagnostics
+
+
 def _solve(
     delays,
     catalog,
@@ -478,9 +547,25 @@ def _solve(
     progress,
     chunk_pairs,
 ) -> GridSolution:
-    """The body of :func:`solve` (same arguments)."""
+    """The body of :func:`solve` (same arguments): set up, iterate, finish."""
     t_start = time.perf_counter()
     timings: dict[str, float] = {}
+    pb = _prepare(
+        delays, catalog, t_ref_s, schedule, baseline_length=baseline_length,
+        min_obs_per_star=min_obs_per_star, exclude_flags=exclude_flags, progress=progress,
+        chunk_pairs=chunk_pairs,
+    )  # fmt: skip
+    timings["setup_s"] = time.perf_counter() - t_start
+    st = _State(pb.p_ap.copy(), np.zeros((pb.n_t, 2)), np.zeros(pb.n_t), pb.length0.copy())
+    it = _iterate(pb, st, max_iterations, tolerance_uas, timings)
+    return _finish(pb, st, it, baseline_length, formal_errors, diagnostics, timings, t_start)
+
+
+def _prepare(
+    delays, catalog, t_ref_s, schedule, *, baseline_length, min_obs_per_star, exclude_flags,
+    progress, chunk_pairs,
+) -> _Problem:  # fmt: skip
+    """Validate the inputs, select the observations, build the network and the tile axes."""
     if baseline_length not in BASELINE_OPTIONS:
         raise ValueError(
             f"baseline_length = {baseline_length!r}: allowed {', '.join(BASELINE_OPTIONS)}"
@@ -504,7 +589,7 @@ def _solve(
         d["tile_id"].to_numpy(), return_index=True, return_inverse=True
     )
     star_ids, star_obs0 = np.unique(d["star_id"].to_numpy(), return_inverse=True)
-    n_t, n_s, n_obs = len(tile_ids), len(star_ids), len(d)
+    n_t, n_s = len(tile_ids), len(star_ids)
     star_n_obs0 = np.bincount(star_obs0, minlength=n_s)
     net, perm = _build_network(star_obs0, tile_obs, n_s, n_t, star_ids)
     few = star_n_obs0 < min_obs_per_star
@@ -515,278 +600,330 @@ def _solve(
             f"{', ...' if few.sum() > 8 else ''}); five parameters per star need more"
         )
     star_ids = star_ids[perm]
-    star_n_obs = star_n_obs0[perm]
-
-    t_obs = d["t_mid_s"].to_numpy(np.float64)
-    delay_obs = d["delay_m"].to_numpy(np.float64)
-    w_obs = 1.0 / d["sigma_m"].to_numpy(np.float64)
     breg = d[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
     b_tile = breg[first_obs]
     length0 = np.linalg.norm(b_tile, axis=1)
+    p_ap = catalog_params(catalog.set_index("star_id").loc[star_ids].reset_index())
+    zb = _tile_boresights(schedule, tile_ids, b_tile, length0, p_ap, net, tile_obs)
+    b0, b1 = net.blocks[0]
+    patch = np.zeros(5 * n_s, dtype=bool)
+    patch[5 * b0 : 5 * b1] = True
+    return _Problem(
+        d=d, t_ref_s=t_ref_s, n_tp=n_tp, has_global=has_global, small=small,
+        n_flagged=n_flagged, tile_ids=tile_ids, tile_obs=tile_obs, star_ids=star_ids,
+        star_n_obs=star_n_obs0[perm], net=net,
+        t_obs=d["t_mid_s"].to_numpy(np.float64), delay_obs=d["delay_m"].to_numpy(np.float64),
+        w_obs=1.0 / d["sigma_m"].to_numpy(np.float64), length0=length0, p_ap=p_ap,
+        cos_ap=np.cos(p_ap[:, 1]), axes0=orthonormal_axes(b_tile, zb), patch=patch,
+        chunk_pairs=chunk_pairs, progress=progress,
+    )  # fmt: skip
 
-    cat = catalog.set_index("star_id").loc[star_ids].reset_index()
-    p_ap = catalog_params(cat)
+
+def _tile_boresights(schedule, tile_ids, b_tile, length0, p_ap, net, tile_obs) -> np.ndarray:
+    """Each tile's ẑ axis: the schedule's boresight, else the mean target direction."""
     if schedule is not None:
         srows = schedule.drop_duplicates("tile_id").set_index("tile_id").loc[tile_ids]
         zb = srows[["boresight_x", "boresight_y", "boresight_z"]].to_numpy(np.float64)
         if np.any(np.abs(np.sum(b_tile * zb, axis=1)) > 1e-9 * length0):
             raise ValueError("the schedule's boresight is not perpendicular to B_reg in some tiles")
-    else:
-        # Without a schedule, ẑ is the mean target direction of the tile (⊥ B_reg below).
-        u_ap = unit_vector(p_ap[:, 0], p_ap[:, 1])
-        zb = np.zeros((n_t, 3))
-        np.add.at(zb, tile_obs, u_ap[net.star_obs])
-    x0, y0, z0 = orthonormal_axes(b_tile, zb)
-    timings["setup_s"] = time.perf_counter() - t_start
+        return zb
+    # Without a schedule, ẑ is the mean target direction of the tile (⊥ B_reg later).
+    u_ap = unit_vector(p_ap[:, 0], p_ap[:, 1])
+    zb = np.zeros((len(tile_ids), 3))
+    np.add.at(zb, tile_obs, u_ap[net.star_obs])
+    return zb
 
-    # State.
-    params = p_ap.copy()
-    rot = np.zeros((n_t, 2))
-    offset = np.zeros(n_t)
-    length = length0.copy()
-    g_length = 0.0  # global length correction (m), "global" option
-    cos_ap = np.cos(p_ap[:, 1])
 
-    def tile_state():
-        x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])
-        return x, y, z, length + g_length
+def _tile_state(pb: _Problem, st: _State):
+    """The tiles' current axes (x, y, z) and baseline lengths."""
+    x0, y0, z0 = pb.axes0
+    x, y, z = rotate_axes(x0, y0, z0, st.rot[:, 0], st.rot[:, 1])
+    return x, y, z, st.length + st.g_length
 
-    def linearise() -> _Linear:
-        x, y, z, L = tile_state()
-        dmod, A, T = _model_rows(params, t_obs, t_ref_s, net, x, y, z, L, offset)
-        r = (delay_obs - dmod) * w_obs
-        A *= w_obs[:, None]
-        T *= w_obs[:, None]
 
-        def pad(v):
-            # Per-tile arrays [n_t, n_max, ...]; padding slots index an appended zero row.
-            return np.concatenate([v, np.zeros((1,) + v.shape[1:])])[net.slots]
+def _linearise(pb: _Problem, st: _State) -> _Linear:
+    """Whitened residuals and partials about the current state, padded per tile."""
+    net = pb.net
+    x, y, z, L = _tile_state(pb, st)
+    dmod, A, T = _model_rows(st.params, pb.t_obs, pb.t_ref_s, net, x, y, z, L, st.offset)
+    r = (pb.delay_obs - dmod) * pb.w_obs
+    A *= pb.w_obs[:, None]
+    T *= pb.w_obs[:, None]
 
-        At = pad(A)
-        Tt = pad(T[:, :n_tp])
-        rt = pad(r)
-        gt = pad(T[:, 3]) if has_global else None
-        U, R = np.linalg.qr(Tt)
-        T_raw = Tt / np.append(w_obs, 1.0)[net.slots][..., None]
-        diagR = np.abs(np.diagonal(R, axis1=1, axis2=2))
-        scale = np.linalg.norm(Tt, axis=1)
-        bad = np.any(diagR <= 1e-10 * np.maximum(scale, 1e-300), axis=1)
-        if bad.any():
-            raise GridFitError(
-                f"tile(s) {', '.join(str(int(t)) for t in tile_ids[bad][:8])}: the observations "
-                f"cannot determine the tile's {n_tp} parameters (degenerate geometry)"
-            )
-        return _Linear(At, U, R, rt, gt, T_raw, float(r @ r))
+    def pad(v):
+        # Per-tile arrays [n_t, n_max, ...]; padding slots index an appended zero row.
+        return np.concatenate([v, np.zeros((1,) + v.shape[1:])])[net.slots]
 
-    def project(U, v):
-        return v - np.einsum("tip,tp->ti", U, np.einsum("tip,ti->tp", U, v))
-
-    n_x = 5 * n_s
-    b0, b1 = net.blocks[0]
-    patch = np.zeros(n_x, dtype=bool)
-    patch[5 * b0 : 5 * b1] = True
-
-    def assemble(lin: _Linear):
-        """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
-        t0 = time.perf_counter()
-        valid = net.slots < n_obs
-        qr_res = project(lin.U, lin.rt)
-        b_s = np.zeros((n_s, 5))
-        sv = np.append(net.star_obs, 0)[net.slots][valid]
-        for c in range(5):
-            b_s[:, c] = np.bincount(sv, lin.At[..., c][valid] * qr_res[valid], minlength=n_s)
-        border = {}
-        if has_global:
-            qg = project(lin.U, lin.gt)
-            n_sg = np.zeros((n_s, 5))
-            for c in range(5):
-                n_sg[:, c] = np.bincount(sv, lin.At[..., c][valid] * qg[valid], minlength=n_s)
-            border = dict(
-                n_sg=n_sg.reshape(-1),
-                n_gg=float(np.sum(lin.gt * qg)),
-                b_g=float(np.sum(lin.gt * qr_res)),
-            )
-        acc = np.empty((len(net.uniq_sa), 25))
-        chunks = _chunks(net.group_starts, len(net.pair_t), chunk_pairs)
-        for c0, c1, u0, u1 in tqdm(
-            chunks,
-            desc="assembly",
-            unit="chunk",
-            disable=not progress or len(chunks) < 4,
-            leave=False,
-        ):
-            t, i, j = net.pair_t[c0:c1], net.pair_i[c0:c1], net.pair_j[c0:c1]
-            q = (i == j) - np.einsum("cp,cp->c", lin.U[t, i], lin.U[t, j])
-            ai = lin.At[t, i] * q[:, None]
-            vals = (ai[:, :, None] * lin.At[t, j][:, None, :]).reshape(-1, 25)
-            acc[u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=0)
-        sizes = [5 * (s1 - s0) for s0, s1 in net.blocks]
-        diag = [np.zeros((s, s)) for s in sizes]
-        sub = [np.zeros((sizes[k + 1], sizes[k])) for k in range(len(sizes) - 1)]
-        for kind, k, u_idx, flat in net.targets:
-            target = diag[k] if kind == "diag" else sub[k]
-            target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
-        for k in range(len(diag)):
-            Dk = np.tril(diag[k])
-            diag[k] = Dk + np.tril(Dk, -1).T
-        timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
-        return diag, sub, b_s.reshape(-1), border
-
-    def constraints():
-        """Scaled gauge modes of the current update and the rhs of the six constraints."""
-        G = gauge_modes(p_ap).reshape(n_s, 5, 6)
-        # The constraints are on Δλ cos β_apriori; the unknown is δλ cos β_current.
-        G[:, 0, :] *= (cos_ap / np.cos(params[:, 1]))[:, None]
-        dl = np.mod(params[:, 0] - p_ap[:, 0] + np.pi, 2.0 * np.pi) - np.pi
-        delta = np.stack(
-            [
-                dl * cos_ap,
-                params[:, 1] - p_ap[:, 1],
-                params[:, 2] - p_ap[:, 2],
-                params[:, 3] - p_ap[:, 3],
-                np.zeros(n_s),
-            ],
-            axis=1,
+    At = pad(A)
+    Tt = pad(T[:, : pb.n_tp])
+    rt = pad(r)
+    gt = pad(T[:, 3]) if pb.has_global else None
+    U, R = np.linalg.qr(Tt)
+    T_raw = Tt / np.append(pb.w_obs, 1.0)[net.slots][..., None]
+    diagR = np.abs(np.diagonal(R, axis1=1, axis2=2))
+    scale = np.linalg.norm(Tt, axis=1)
+    bad = np.any(diagR <= 1e-10 * np.maximum(scale, 1e-300), axis=1)
+    if bad.any():
+        raise GridFitError(
+            f"tile(s) {', '.join(str(int(t)) for t in pb.tile_ids[bad][:8])}: the observations "
+            f"cannot determine the tile's {pb.n_tp} parameters (degenerate geometry)"
         )
-        current = gauge_modes(p_ap).T @ delta.reshape(-1)
-        return G.reshape(n_x, 6), -current
+    return _Linear(At, U, R, rt, gt, T_raw, float(r @ r))
 
-    history: list[float] = []
-    breakdown: list[dict] = []
-    chi2_hist: list[float] = []
-    status, message = 1, f"maximum number of iterations ({max_iterations}) reached"
-    fac = None
-    lin = None
-    border_solution = None
-    bar = tqdm(total=max_iterations, desc="gridfit", unit="it", disable=not progress, leave=False)
-    iterations = 0
-    while iterations < max_iterations:
-        iterations += 1
+
+def _project(U, v):
+    """``v`` with each tile's component in the span of its tile columns removed."""
+    return v - np.einsum("tip,tp->ti", U, np.einsum("tip,ti->tp", U, v))
+
+
+def _star_sums(pb: _Problem, lin: _Linear, v: np.ndarray) -> np.ndarray:
+    """Σ over each star's observations of its five partials times ``v`` (padded), ``[n_s, 5]``."""
+    net = pb.net
+    valid = net.slots < pb.n_obs
+    sv = np.append(net.star_obs, 0)[net.slots][valid]
+    out = np.zeros((pb.n_s, 5))
+    for c in range(5):
+        out[:, c] = np.bincount(sv, lin.At[..., c][valid] * v[valid], minlength=pb.n_s)
+    return out
+
+
+def _assemble(pb: _Problem, lin: _Linear, timings: dict):
+    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
+    t0 = time.perf_counter()
+    net = pb.net
+    b_s = _star_sums(pb, lin, _project(lin.U, lin.rt))
+    border = {}
+    if pb.has_global:
+        qg = _project(lin.U, lin.gt)
+        border = dict(
+            n_sg=_star_sums(pb, lin, qg).reshape(-1),
+            n_gg=float(np.sum(lin.gt * qg)),
+            b_g=float(np.sum(lin.gt * _project(lin.U, lin.rt))),
+        )
+    acc = np.empty((len(net.uniq_sa), 25))
+    chunks = _chunks(net.group_starts, len(net.pair_t), pb.chunk_pairs)
+    for c0, c1, u0, u1 in tqdm(
+        chunks,
+        desc="assembly",
+        unit="chunk",
+        disable=not pb.progress or len(chunks) < 4,
+        leave=False,
+    ):
+        t, i, j = net.pair_t[c0:c1], net.pair_i[c0:c1], net.pair_j[c0:c1]
+        q = (i == j) - np.einsum("cp,cp->c", lin.U[t, i], lin.U[t, j])
+        ai = lin.At[t, i] * q[:, None]
+        vals = (ai[:, :, None] * lin.At[t, j][:, None, :]).reshape(-1, 25)
+        acc[u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=0)
+    sizes = [5 * (s1 - s0) for s0, s1 in net.blocks]
+    diag = [np.zeros((s, s)) for s in sizes]
+    sub = [np.zeros((sizes[k + 1], sizes[k])) for k in range(len(sizes) - 1)]
+    for kind, k, u_idx, flat in net.targets:
+        target = diag[k] if kind == "diag" else sub[k]
+        target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
+    for k in range(len(diag)):
+        Dk = np.tril(diag[k])
+        diag[k] = Dk + np.tril(Dk, -1).T
+    timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
+    return diag, sub, b_s.reshape(-1), border
+
+
+def _constraints(pb: _Problem, st: _State):
+    """Gauge modes of the current update and the rhs of the six no-rotation/spin conditions."""
+    p_ap, params, n_s = pb.p_ap, st.params, pb.n_s
+    G = gauge_modes(p_ap).reshape(n_s, 5, 6)
+    # The constraints are on Δλ cos β_apriori; the unknown is δλ cos β_current.
+    G[:, 0, :] *= (pb.cos_ap / np.cos(params[:, 1]))[:, None]
+    dl = np.mod(params[:, 0] - p_ap[:, 0] + np.pi, 2.0 * np.pi) - np.pi
+    delta = np.stack(
+        [
+            dl * pb.cos_ap,
+            params[:, 1] - p_ap[:, 1],
+            params[:, 2] - p_ap[:, 2],
+            params[:, 3] - p_ap[:, 3],
+            np.zeros(n_s),
+        ],
+        axis=1,
+    )
+    current = gauge_modes(p_ap).T @ delta.reshape(-1)
+    return G.reshape(pb.n_x, 6), -current
+
+
+def _factor(pb: _Problem, diag, sub, GE) -> BlockTridiagonalCholesky:
+    """Cholesky of the reduced matrix with the gauge patch G_E G_Eᵀ added to its first block."""
+    b0, b1 = pb.net.blocks[0]
+    GE0 = GE[5 * b0 : 5 * b1]
+    diag[0] += GE0 @ GE0.T
+    try:
+        return BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+    except NotPositiveDefiniteError as exc:
+        s_bad = exc.index // 5
+        raise GridFitError(
+            f"the reduced normal matrix is not positive definite at star_id "
+            f"{int(pb.star_ids[min(s_bad, pb.n_s - 1)])} ({STAR_COLUMNS[exc.index % 5]}): its "
+            "observations do not determine its five parameters"
+        ) from None
+
+
+def _bordered_solve(pb: _Problem, fac, b_s, border, Gs, GE, cs):
+    """The star update of the exact, bordered (Lagrange) system; returns (dx, dg, border)."""
+    cols = [Gs, GE]
+    if pb.has_global:
+        cols.insert(0, border["n_sg"][:, None])
+    Acol = np.concatenate(cols, axis=1)
+    # Bordered (exact Lagrange) solve.  With Z = (N + G_E G_Eᵀ)⁻¹ and the border columns
+    # A = [n_sg, G, G_E]: x = Z (b + A v), v = (−δg, −λ, μ) with λ the multipliers and
+    # μ = G_Eᵀx; the conditions n_gsᵀx + n_gg δg = b_g, Gᵀx = c and G_Eᵀx = μ give
+    # (AᵀZA − E) v = (b_g, c, 0) − AᵀZb with E = diag(n_gg, 0₆, I₆).
+    ZA = fac.solve(Acol)
+    Zb = fac.solve(b_s)
+    n_b = Acol.shape[1]
+    E = np.zeros((n_b, n_b))
+    rhs = np.zeros(n_b)
+    o = 0
+    if pb.has_global:
+        E[0, 0] = border["n_gg"]
+        rhs[0] = border["b_g"]
+        o = 1
+    rhs[o : o + 6] = cs
+    E[o + 6 :, o + 6 :] = np.eye(6)
+    M = Acol.T @ ZA - E
+    M = 0.5 * (M + M.T)
+    rhs = rhs - Acol.T @ Zb
+    # Column-norm equilibration: the six μ rows can have a near-zero diagonal.
+    sc = 1.0 / np.sqrt(np.linalg.norm(M, axis=0))
+    v = sc * np.linalg.solve(M * sc[:, None] * sc[None, :], rhs * sc)
+    dx = Zb + ZA @ v
+    dg = -v[0] if pb.has_global else 0.0
+    return dx, dg, dict(Acol=Acol, ZA=ZA, M=M, n_b=n_b)
+
+
+def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict) -> _Step:
+    """Assemble, factor and solve one Gauss–Newton step; back-substitute the tile updates."""
+    diag, sub, b_s, border = _assemble(pb, lin, timings)
+    G, c = _constraints(pb, st)
+    d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
+    d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
+    scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
+    Gs = G * scale_cols
+    cs = c * scale_cols
+    GE = np.where(pb.patch[:, None], Gs, 0.0)
+    t0 = time.perf_counter()
+    fac = _factor(pb, diag, sub, GE)
+    del diag, sub
+    timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
+    t0 = time.perf_counter()
+    dx, dg, border_solution = _bordered_solve(pb, fac, b_s, border, Gs, GE, cs)
+    # Back-substitution of the tile updates.
+    net, n_s = pb.net, pb.n_s
+    dxs = dx.reshape(n_s, 5)
+    xs_pad = np.concatenate([dxs, np.zeros((1, 5))])[np.append(net.star_obs, n_s)[net.slots]]
+    zres = lin.rt - np.einsum("tik,tik->ti", lin.At, xs_pad)
+    if pb.has_global:
+        zres = zres - lin.gt * dg
+    wt = np.einsum("tip,ti->tp", lin.U, zres)
+    dy = np.linalg.solve(lin.R, wt[..., None])[..., 0]
+    timings["solve_s"] = timings.get("solve_s", 0.0) + time.perf_counter() - t0
+    return _Step(dxs, dy, dg, fac, border_solution)
+
+
+def _update_sizes(pb: _Problem, st: _State, lin: _Linear, s: _Step) -> tuple[float, dict]:
+    """The largest update (µas, µas/yr; tiles as δd/L) and its breakdown by parameter kind."""
+    dxs, dy, dg = s.dxs, s.dy, s.dg
+    L_now = st.length + st.g_length
+    # Tiles count by the largest change they make in any of their modelled delays, as an
+    # angle over the baseline (the brief's δC/L generalised): a poorly determined
+    # combination of a tile's angles and offset jitters at the float64 floor of the
+    # delays (1 ulp of 10 m ≈ 4e-5 µas) times its formal error, far above 1e-3 µas for
+    # some tiles, while its effect on the delays — all the stars see — is at that floor.
+    dd = np.einsum("tip,tp->ti", lin.Tt, dy)
+    if pb.has_global:
+        dd = dd + lin.gt / np.append(pb.w_obs, 1.0)[pb.net.slots] * dg
+    upd = {
+        "star_position": np.abs(dxs[:, :2]).max() / UAS_RAD,
+        "star_pm": np.abs(dxs[:, 2:4]).max() / UAS_RAD,
+        "star_plx": np.abs(dxs[:, 4]).max() / UAS_RAD,
+        "tile_delay": np.abs(dd / L_now[:, None]).max() / UAS_RAD,
+    }
+    max_upd = float(max(upd.values()))
+    upd["tile_angles"] = np.abs(dy[:, :2]).max() / UAS_RAD
+    upd["tile_offset"] = np.abs(dy[:, 2] / L_now).max() / UAS_RAD
+    if pb.n_tp == 4:
+        upd["tile_length"] = np.abs(dy[:, 3] / L_now).max() / UAS_RAD
+    if pb.has_global:
+        upd["global_length"] = abs(dg) / np.mean(pb.length0) / UAS_RAD
+    return max_upd, {k: float(v) for k, v in upd.items()}
+
+
+def _apply(pb: _Problem, st: _State, s: _Step) -> None:
+    """Apply a step: stars, then tile rotations re-expressed about the scheduled axes."""
+    x0, y0, z0 = pb.axes0
+    st.params = apply_star_update(st.params, s.dxs)
+    x, y, z = rotate_axes(x0, y0, z0, st.rot[:, 0], st.rot[:, 1])[:3]
+    xn = rotate_axes(x, y, z, s.dy[:, 0], s.dy[:, 1])[0]
+    st.rot = np.stack(rotation_angles(xn, x0, y0, z0), axis=1)
+    st.offset = st.offset + s.dy[:, 2]
+    if pb.n_tp == 4:
+        st.length = st.length + s.dy[:, 3]
+    st.g_length += s.dg
+
+
+@dataclass
+class _Iterations:
+    """What the Gauss–Newton loop leaves for the result (internal)."""
+
+    status: int
+    message: str
+    iterations: int
+    history: list
+    breakdown: list
+    chi2_hist: list
+    lin: _Linear | None
+    step: _Step | None
+
+
+def _iterate(pb: _Problem, st: _State, max_iterations, tolerance_uas, timings) -> _Iterations:
+    """Gauss–Newton iterations until the largest update is below the tolerance."""
+    it = _Iterations(1, f"maximum number of iterations ({max_iterations}) reached", 0, [], [], [],
+                     None, None)  # fmt: skip
+    bar = tqdm(
+        total=max_iterations, desc="gridfit", unit="it", disable=not pb.progress, leave=False
+    )
+    while it.iterations < max_iterations:
+        it.iterations += 1
         t0 = time.perf_counter()
-        lin = linearise()
-        chi2_hist.append(lin.chi2)
+        it.lin = _linearise(pb, st)
+        it.chi2_hist.append(it.lin.chi2)
         timings["linearise_s"] = timings.get("linearise_s", 0.0) + time.perf_counter() - t0
-        diag, sub, b_s, border = assemble(lin)
-        G, c = constraints()
-        d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
-        d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
-        scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
-        Gs = G * scale_cols
-        cs = c * scale_cols
-        GE = np.where(patch[:, None], Gs, 0.0)
-        GE0 = GE[5 * b0 : 5 * b1]
-        diag[0] += GE0 @ GE0.T
-        t0 = time.perf_counter()
-        try:
-            fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
-        except NotPositiveDefiniteError as exc:
-            s_bad = exc.index // 5
-            raise GridFitError(
-                f"the reduced normal matrix is not positive definite at star_id "
-                f"{int(star_ids[min(s_bad, n_s - 1)])} ({STAR_COLUMNS[exc.index % 5]}): its "
-                "observations do not determine its five parameters"
-            ) from None
-        del diag, sub
-        timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
-        t0 = time.perf_counter()
-        cols = [Gs, GE]
-        if has_global:
-            cols.insert(0, border["n_sg"][:, None])
-        Acol = np.concatenate(cols, axis=1)
-        # Bordered (exact Lagrange) solve.  With Z = (N + G_E G_Eᵀ)⁻¹ and the border columns
-        # A = [n_sg, G, G_E]: x = Z (b + A v), v = (−δg, −λ, μ) with λ the multipliers and
-        # μ = G_Eᵀx; the conditions n_gsᵀx + n_gg δg = b_g, Gᵀx = c and G_Eᵀx = μ give
-        # (AᵀZA − E) v = (b_g, c, 0) − AᵀZb with E = diag(n_gg, 0₆, I₆).
-        ZA = fac.solve(Acol)
-        Zb = fac.solve(b_s)
-        n_b = Acol.shape[1]
-        E = np.zeros((n_b, n_b))
-        rhs = np.zeros(n_b)
-        o = 0
-        if has_global:
-            E[0, 0] = border["n_gg"]
-            rhs[0] = border["b_g"]
-            o = 1
-        rhs[o : o + 6] = cs
-        E[o + 6 :, o + 6 :] = np.eye(6)
-        M = Acol.T @ ZA - E
-        M = 0.5 * (M + M.T)
-        rhs = rhs - Acol.T @ Zb
-        # Column-norm equilibration: the six μ rows can have a near-zero diagonal.
-        sc = 1.0 / np.sqrt(np.linalg.norm(M, axis=0))
-        v = sc * np.linalg.solve(M * sc[:, None] * sc[None, :], rhs * sc)
-        dx = Zb + ZA @ v
-        dg = -v[0] if has_global else 0.0
-        border_solution = dict(Acol=Acol, ZA=ZA, M=M, n_b=n_b)
-        # Back-substitution of the tile updates.
-        dxs = dx.reshape(n_s, 5)
-        xs_pad = np.concatenate([dxs, np.zeros((1, 5))])[np.append(net.star_obs, n_s)[net.slots]]
-        zres = lin.rt - np.einsum("tik,tik->ti", lin.At, xs_pad)
-        if has_global:
-            zres = zres - lin.gt * dg
-        wt = np.einsum("tip,ti->tp", lin.U, zres)
-        dy = np.linalg.solve(lin.R, wt[..., None])[..., 0]
-        timings["solve_s"] = timings.get("solve_s", 0.0) + time.perf_counter() - t0
-
-        # Largest update in µas (µas/yr); offsets and lengths as δC/L, δL/L.
-        L_now = length + g_length
-        # Tiles count by the largest change they make in any of their modelled delays, as an
-        # angle over the baseline (the brief's δC/L generalised): a poorly determined
-        # combination of a tile's angles and offset jitters at the float64 floor of the
-        # delays (1 ulp of 10 m ≈ 4e-5 µas) times its formal error, far above 1e-3 µas for
-        # some tiles, while its effect on the delays — all the stars see — is at that floor.
-        dd = np.einsum("tip,tp->ti", lin.Tt, dy)
-        if has_global:
-            dd = dd + lin.gt / np.append(w_obs, 1.0)[net.slots] * dg
-        upd = {
-            "star_position": np.abs(dxs[:, :2]).max() / UAS_RAD,
-            "star_pm": np.abs(dxs[:, 2:4]).max() / UAS_RAD,
-            "star_plx": np.abs(dxs[:, 4]).max() / UAS_RAD,
-            "tile_delay": np.abs(dd / L_now[:, None]).max() / UAS_RAD,
-        }
-        max_upd = float(max(upd.values()))
-        upd["tile_angles"] = np.abs(dy[:, :2]).max() / UAS_RAD
-        upd["tile_offset"] = np.abs(dy[:, 2] / L_now).max() / UAS_RAD
-        if n_tp == 4:
-            upd["tile_length"] = np.abs(dy[:, 3] / L_now).max() / UAS_RAD
-        if has_global:
-            upd["global_length"] = abs(dg) / np.mean(length0) / UAS_RAD
-        history.append(max_upd)
-        breakdown.append({k: float(v) for k, v in upd.items()})
-
-        # Apply: stars, then tile rotations re-expressed about the scheduled axes.
-        params = apply_star_update(params, dxs)
-        x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])[:3]
-        xn = rotate_axes(x, y, z, dy[:, 0], dy[:, 1])[0]
-        rot = np.stack(rotation_angles(xn, x0, y0, z0), axis=1)
-        offset = offset + dy[:, 2]
-        if n_tp == 4:
-            length = length + dy[:, 3]
-        g_length += dg
-        bar.set_postfix(max_update_uas=f"{max_upd:.3g}", chi2=f"{lin.chi2:.4g}")
+        it.step = _step(pb, st, it.lin, timings)
+        max_upd, upd = _update_sizes(pb, st, it.lin, it.step)
+        it.history.append(max_upd)
+        it.breakdown.append(upd)
+        _apply(pb, st, it.step)
+        bar.set_postfix(max_update_uas=f"{max_upd:.3g}", chi2=f"{it.lin.chi2:.4g}")
         bar.update(1)
         if max_upd < tolerance_uas:
-            status = 0
-            message = (
+            it.status = 0
+            it.message = (
                 f"converged: largest update {max_upd:.3g} µas < tolerance {tolerance_uas:g} µas"
             )
             break
     bar.close()
+    return it
 
-    # Final residuals and χ².
-    x, y, z, L = tile_state()
-    dmod = model_delays(
-        params[net.star_obs],
-        t_obs,
-        t_ref_s,
-        x[net.tile_obs],
-        L[net.tile_obs],
-        offset[net.tile_obs],
-    )
-    resid = delay_obs - dmod
-    chi2 = float(np.sum((resid * w_obs) ** 2))
+
+def _finish(
+    pb: _Problem, st: _State, it: _Iterations, baseline_length, formal_errors, diagnostics,
+    timings, t_start,
+) -> GridSolution:  # fmt: skip
+    """Final residuals, χ², formal errors and diagnostics: the :class:`GridSolution`."""
+    net, n_s, n_t, n_tp, has_global = pb.net, pb.n_s, pb.n_t, pb.n_tp, pb.has_global
+    x, y, z, L = _tile_state(pb, st)
+    to = net.tile_obs
+    dmod = model_delays(st.params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], L[to], st.offset[to])
+    resid = pb.delay_obs - dmod
+    chi2 = float(np.sum((resid * pb.w_obs) ** 2))
     n_par = 5 * n_s + n_tp * n_t + (1 if has_global else 0)
-    dof = n_obs - n_par + 6
+    dof = pb.n_obs - n_par + 6
 
     sig_x = np.full((n_s, 5), np.nan)
     sig_t = np.full((n_t, 4), np.nan)
@@ -797,55 +934,53 @@ def _solve(
         "n_blocks": len(net.blocks),
         "max_block_params": int(max(5 * (s1 - s0) for s0, s1 in net.blocks)),
     }
+    fac, border = it.step.fac, it.step.border
     if formal_errors:
         t0 = time.perf_counter()
-        sig_x, sig_t_est, sig_g = _formal_errors(fac, border_solution, lin, net, n_tp, has_global)
+        sig_x, sig_t_est, sig_g = _formal_errors(fac, border, it.lin, net, n_tp, has_global)
         sig_t[:, :n_tp] = sig_t_est
         if has_global:
             sig_t[:, 3] = sig_g
         timings["formal_errors_s"] = time.perf_counter() - t0
     if diagnostics:
         t0 = time.perf_counter()
-        condition.update(_condition(fac, border_solution, gauge_modes(params), net, n_x))
+        condition.update(_condition(fac, border, gauge_modes(st.params), net, pb.n_x))
         timings["diagnostics_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
-
-    tile_params = np.column_stack([rot, offset, length + g_length])
-    order_obs = d["obs_id"].to_numpy()
     return GridSolution(
-        status=status,
-        success=status == 0,
-        message=message,
-        iterations=iterations,
+        status=it.status,
+        success=it.status == 0,
+        message=it.message,
+        iterations=it.iterations,
         chi2=chi2,
         chi2_reduced=chi2 / dof if dof > 0 else float("nan"),
         dof=int(dof),
-        n_observations=int(n_obs),
+        n_observations=int(pb.n_obs),
         n_stars=int(n_s),
         n_tiles=int(n_t),
-        max_last_update_uas=history[-1],
-        update_history_uas=history,
-        chi2_history=chi2_hist,
+        max_last_update_uas=it.history[-1],
+        update_history_uas=it.history,
+        chi2_history=it.chi2_hist,
         condition=condition,
         timings=timings,
         gauge=GAUGE_TEXT.format(n=n_s),
         baseline_length=baseline_length,
-        t_ref_s=float(t_ref_s),
-        star_id=star_ids,
-        params=params,
+        t_ref_s=float(pb.t_ref_s),
+        star_id=pb.star_ids,
+        params=st.params,
         formal_errors=sig_x,
-        star_n_obs=star_n_obs,
-        tile_id=tile_ids,
-        tile_n_obs=np.bincount(tile_obs, minlength=n_t),
-        tile_params=tile_params,
+        star_n_obs=pb.star_n_obs,
+        tile_id=pb.tile_ids,
+        tile_n_obs=np.bincount(pb.tile_obs, minlength=n_t),
+        tile_params=np.column_stack([st.rot, st.offset, st.length + st.g_length]),
         tile_formal_errors=sig_t,
-        global_length_m=float(np.mean(length0) + g_length) if has_global else float("nan"),
+        global_length_m=float(np.mean(pb.length0) + st.g_length) if has_global else float("nan"),
         global_length_sigma_m=float(sig_g),
-        obs_id=order_obs,
+        obs_id=pb.d["obs_id"].to_numpy(),
         residuals_m=resid,
-        excluded_tiles=small,
-        n_obs_flagged=n_flagged,
-        extra={"update_breakdown_uas": breakdown},
+        excluded_tiles=pb.small,
+        n_obs_flagged=pb.n_flagged,
+        extra={"update_breakdown_uas": it.breakdown},
     )
 
 

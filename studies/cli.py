@@ -13,7 +13,7 @@ from typing import Annotated
 
 import typer
 
-from fullsim.mission.config import Config, ConfigError, dump_config, load_config
+from fullsim.mission.config import Config, ConfigError, load_config
 
 app = typer.Typer(
     add_completion=False,
@@ -53,34 +53,17 @@ def resolve(config: Path | None, seed: int | None) -> tuple[Config, int]:
 @app.command()
 def schedule(config: ConfigOpt = None, out: OutOpt = Path("out/schedule"), seed: SeedOpt = None):
     """Generate the catalogs and the observing schedule (SPEC 2-3)."""
-    from fullsim.mission.io import command_line, write_json_atomic, write_text_atomic
-    from fullsim.mission.schedule import make_schedule, write_schedule
-    from studies.plots import plot_sky
+    from fullsim.mission.io import command_line
+    from studies.common import make_schedule_dir
 
     cfg, seed = resolve(config, seed)
-    t0 = time.perf_counter()
     try:
-        sched = make_schedule(cfg, seed)
+        _, summary = make_schedule_dir(
+            cfg, seed, out, command=command_line(),
+            created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
+        )  # fmt: skip
     except ValueError as exc:
         fail(str(exc))
-    out.mkdir(parents=True, exist_ok=True)
-    write_schedule(sched, cfg, out, seed)
-    write_text_atomic(out / "config.toml", dump_config(cfg))
-    plot_sky(
-        out / "sky.png",
-        sched.fields,
-        sched.catalog_true,
-        sched.obs_true,
-        title=f"{cfg.run.name}: {len(sched.obs_true)} observations in {cfg.schedule.n_tiles} tiles",
-    )
-    summary = dict(sched.summary)
-    summary.update(
-        seed=seed,
-        command=command_line(),
-        created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
-        wall_s=time.perf_counter() - t0,
-    )
-    write_json_atomic(out / "summary.json", summary)
     s = summary
     typer.echo(
         f"schedule '{cfg.run.name}' (seed {seed}): {s['n_tiles']} tiles, "
@@ -210,11 +193,10 @@ def demo(
 ):
     """The end-to-end demo: schedule → fastsim → gridfit → score, plus one fullsim
     observation's feed-forward diagnostics."""
-    from fullsim.mission.io import command_line, write_json_atomic, write_text_atomic
-    from fullsim.mission.schedule import make_schedule, write_schedule
+    from fullsim.mission.io import command_line, write_json_atomic
     from gridfit.app import run_gridfit
+    from studies.common import make_schedule_dir
     from studies.mission import run_mission
-    from studies.plots import plot_sky
     from studies.registry import run_study
 
     cfg, seed = resolve(config, seed)
@@ -222,12 +204,7 @@ def demo(
     sched_dir, fast_dir, fit_dir, ff_dir = (out / n for n in ("schedule", "fastsim", "gridfit",
                                                               "feedforward"))  # fmt: skip
     typer.echo(f"[1/4] schedule ({cfg.schedule.n_tiles} tiles) -> {sched_dir}")
-    sched = make_schedule(cfg, seed)
-    sched_dir.mkdir(parents=True, exist_ok=True)
-    write_schedule(sched, cfg, sched_dir, seed)
-    write_text_atomic(sched_dir / "config.toml", dump_config(cfg))
-    write_json_atomic(sched_dir / "summary.json", sched.summary)
-    plot_sky(sched_dir / "sky.png", sched.fields, sched.catalog_true, sched.obs_true)
+    sched, _ = make_schedule_dir(cfg, seed, sched_dir, command=command_line())
     typer.echo(f"[2/4] fastsim at {cfg.fastsim.step_ms:g} ms over "
                f"{len(sched.obs_true)} observations -> {fast_dir}")  # fmt: skip
     fast = run_mission(cfg, seed, "fast", sched_dir, fast_dir, batch=512, n_workers=workers,

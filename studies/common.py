@@ -32,6 +32,7 @@ __all__ = [
     "write_summary",
     "write_resolved_config",
     "ensure_schedule",
+    "make_schedule_dir",
 ]
 
 #: Name of the results table (``.parquet`` and ``.csv``) every study writes.
@@ -216,8 +217,8 @@ def ensure_schedule(cfg: Config, seed: int, sched_dir: str | Path) -> tuple[Path
     """
     import json
 
-    from fullsim.mission.io import read_provenance, write_json_atomic, write_text_atomic
-    from fullsim.mission.schedule import SCHEDULE_FILES, make_schedule, summarize, write_schedule
+    from fullsim.mission.io import read_provenance
+    from fullsim.mission.schedule import SCHEDULE_FILES
 
     d = Path(sched_dir)
     text = dump_config(cfg)
@@ -234,14 +235,34 @@ def ensure_schedule(cfg: Config, seed: int, sched_dir: str | Path) -> tuple[Path
             same_seed = False
         if same_seed:
             return d, json.loads(sum_path.read_text())
+    _, summary = make_schedule_dir(cfg, seed, d, plot=False)
+    return d, summary
+
+
+def make_schedule_dir(
+    cfg: Config, seed: int, out_dir: str | Path, plot: bool = True, **summary_extra: Any
+) -> tuple[Any, dict[str, Any]]:
+    """Make the schedule of ``(cfg, seed)`` and write its directory (and ``sky.png``).
+
+    Returns
+    -------
+    sched : fullsim.mission.schedule.Schedule
+    summary : dict
+        What ``summary.json`` holds (the schedule's figures, ``seed``, ``summary_extra``).
+    """
+    from fullsim.mission.schedule import make_schedule, write_schedule_dir
+    from studies.plots import plot_sky
+
     t0 = time.perf_counter()
     sched = make_schedule(cfg, seed)
-    d.mkdir(parents=True, exist_ok=True)
-    cfg_path.unlink(missing_ok=True)
-    write_schedule(sched, cfg, d, seed)
-    summary = summarize(sched, cfg, time.perf_counter() - t0)
-    summary["seed"] = int(seed)
-    write_json_atomic(sum_path, json_clean(summary))
-    # Written last: its presence with the right text marks a complete schedule directory.
-    write_text_atomic(cfg_path, text)
-    return d, summary
+    out = Path(out_dir)
+    if plot:
+        out.mkdir(parents=True, exist_ok=True)
+        plot_sky(
+            out / "sky.png", sched.fields, sched.catalog_true, sched.obs_true,
+            title=f"{cfg.run.name}: {len(sched.obs_true)} observations in "
+            f"{cfg.schedule.n_tiles} tiles",
+        )  # fmt: skip
+    extra = {"wall_s": time.perf_counter() - t0, **summary_extra}
+    summary = write_schedule_dir(sched, cfg, out, seed, **extra)
+    return sched, summary

@@ -65,24 +65,18 @@ def _fringe_curves(cfg: Config, fr: pd.DataFrame, n_co: int, mag: float, resid_m
     """Cell table with wavelengths and centres, and the model/fitted fringe curves per bin."""
     import torch
 
-    from fullsim.fring import estimate_fringes, fit_matrices
-    from fullsim.white import bin_wavelengths_m, cell_sinc, counts_per_cell, pzt_cells_m
+    from fullsim.instrument import Instrument
+    from fullsim.white import cell_sinc
 
-    ins, e = cfg.instrument, cfg.errors
-    lam = bin_wavelengths_m(ins.band_min_m, ins.band_max_m, ins.n_bins)
-    xbar, width = pzt_cells_m(ins.pzt_ramp_m, ins.substeps)
+    ins = cfg.instrument
+    inst = Instrument.from_config(cfg)
+    lam, xbar, width = inst.wavelengths_m, inst.cell_centres_m, inst.cell_width_m
     fr = fr.sort_values(["bin", "cell"]).reset_index(drop=True)
     fr["cell_centre_nm"] = 1e9 * xbar[fr["cell"].to_numpy()]
     fr["wavelength_nm"] = 1e9 * lam[fr["bin"].to_numpy()]
-    counts = fr["counts"].to_numpy().reshape(1, ins.n_bins, ins.substeps)
-    fe = estimate_fringes(
-        torch.tensor(np.array(counts, dtype=np.float64)),
-        fit_matrices(lam, xbar, width),
-        ins.readout_sigma_counts if e.readout else 0.0,
-        photon_noise=e.photon,
-        bias_correction=cfg.fringe.bias_correction,
-    )
-    f0 = float(counts_per_cell(mag, ins.counts_per_cell_mag7)) * n_co
+    counts = fr["counts"].to_numpy().reshape(1, inst.n_bins, inst.n_cells)
+    fe = inst.estimate(torch.tensor(np.array(counts, dtype=np.float64)), inst.matrices())
+    f0 = float(inst.counts_per_cell(mag)) * n_co
     s = cell_sinc(lam, width)
     x = np.linspace(-0.5 * ins.pzt_ramp_m, 0.5 * ins.pzt_ramp_m, 400)
     curves: dict[Any, Any] = {"x_nm": 1e9 * x}

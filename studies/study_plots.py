@@ -16,6 +16,7 @@ Never touches pyplot's global state, so it is safe in worker threads and tests.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -96,6 +97,7 @@ def plot_uncalibrated(
     points: pd.DataFrame,
     fits: dict,
     forms: list[str],
+    law: Callable[[np.ndarray, float, float], np.ndarray],
     check: pd.DataFrame | None = None,
     title: str = "",
 ) -> Path:
@@ -112,6 +114,9 @@ def plot_uncalibrated(
         Fits by form and ``"joint"`` (``sigma0_uas``, ``sigma_k_pm`` and errors).
     forms : list of str
         The forms swept.
+    law : callable
+        ``law(sigma_u_pm, sigma0_uas, sigma_k_pm) -> µas``: the fitted curve to draw (the
+        study passes :func:`studies.uncalibrated.catalog_law`).
     check : DataFrame, optional
         Check-scale points with a ``fidelity`` column (``full``, ``fast``); drawn in a second
         panel.
@@ -120,8 +125,6 @@ def plot_uncalibrated(
     -------
     Path
     """
-    from studies.uncalibrated import catalog_law
-
     fig = Figure(figsize=UNCALIBRATED_SIZE)
     axes = fig.subplots(1, 2 if check is not None else 1, squeeze=False)[0]
     ax = axes[0]
@@ -141,7 +144,7 @@ def plot_uncalibrated(
             f = fits[form]
             ax.plot(
                 xs,
-                catalog_law(1e3 * xs, f["sigma0_uas"], f["sigma_k_pm"]),
+                law(1e3 * xs, f["sigma0_uas"], f["sigma_k_pm"]),
                 "--",
                 color=color,
                 lw=1,
@@ -151,7 +154,7 @@ def plot_uncalibrated(
         f = fits["joint"]
         ax.plot(
             xs,
-            catalog_law(1e3 * xs, f["sigma0_uas"], f["sigma_k_pm"]),
+            law(1e3 * xs, f["sigma0_uas"], f["sigma_k_pm"]),
             "-",
             color="k",
             lw=1.2,

@@ -286,8 +286,8 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
     """
     from fullsim.mission.io import provenance, read_parquet, write_json_atomic, write_parquet
     from fullsim.mission.schedule import read_schedule
-    from fullsim.mission.sky import UAS_RAD, catalog_params
-    from gridfit import score, solve
+    from gridfit import solve
+    from gridfit.score import catalog_table
 
     p = task.params
     cfg = config_from_dict(json.loads(p["config_json"]))
@@ -305,18 +305,10 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
         baseline_length=g.baseline_length, tolerance_uas=g.tolerance_uas,
         max_iterations=g.max_iterations,
     )  # fmt: skip
-    truth = catalog_params(
-        sched["catalog_true"].set_index("star_id").loc[sol.star_id].reset_index()
-    )
-    sc = score(sol.params, truth, sol.formal_errors)
-    errors = sc.pop("errors") / UAS_RAD
+    cat, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
     fit_s = time.perf_counter() - t0
     out = Path(p["point_dir"])
     out.mkdir(parents=True, exist_ok=True)
-    cat = sol.catalog_frame(sched["catalog_apriori"])
-    for k, col in enumerate(("err_lon_uas", "err_lat_uas", "err_pm_lon_uas_per_yr",
-                             "err_pm_lat_uas_per_yr", "err_plx_uas")):  # fmt: skip
-        cat[col] = errors[:, k]
     meta = {k: p[k] for k in ("label", "form", "sigma_u_nm", "delays_path", "delays_sha256")}
     write_parquet(
         cat,
@@ -683,7 +675,8 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
         )
 
     plot = plot_uncalibrated(
-        out / "uncalibrated_delay.png", main, fits, o["forms"], check=chk if len(chk) else None,
+        out / "uncalibrated_delay.png", main, fits, o["forms"], law=catalog_law,
+        check=chk if len(chk) else None,
         title=(
             f"{cfg.run.name}: {ssum.get('n_observations')} observations, "
             f"{o['fidelity']}sim" + (f" τ = {cfg.fastsim.step_ms:g} ms" if o["fidelity"] == "fast"

@@ -124,30 +124,19 @@ def bias_table(
         ``delay_bias_se_nm``, ``delay_sd_nm``, ``vis_bias`` and ``vis_bias_se`` (mean over
         bins), ``vis_bias_bin{i}`` and ``vis_bias_se_bin{i}``.
     """
-    from fullsim.fring import estimate_fringes, fit_matrices
-    from fullsim.white import (
-        bin_wavelengths_m,
-        counts_per_cell,
-        expected_counts,
-        noisy_counts,
-        pzt_cells_m,
-    )
+    from fullsim.instrument import Instrument
+    from fullsim.white import expected_counts, noisy_counts
 
-    ins, e, fr = cfg.instrument, cfg.errors, cfg.fringe
-    lam = bin_wavelengths_m(ins.band_min_m, ins.band_max_m, ins.n_bins)
-    xbar, width = pzt_cells_m(ins.pzt_ramp_m, ins.substeps)
-    mats = fit_matrices(lam, xbar, width)
-    v_true = torch.as_tensor(np.asarray(ins.visibility, dtype=np.float64))
-    nb, nc = ins.n_bins, ins.substeps
-    fit_opts = dict(
-        readout_sigma_counts=ins.readout_sigma_counts if e.readout else 0.0,
-        photon_noise=e.photon,
-        lock_chi2_threshold=fr.lock_chi2_threshold,
-    )
+    ins, e = cfg.instrument, cfg.errors
+    inst = Instrument.from_config(cfg)
+    lam, xbar, width = inst.wavelengths_m, inst.cell_centres_m, inst.cell_width_m
+    mats = inst.matrices()
+    v_true = torch.as_tensor(inst.visibility)
+    nb, nc = inst.n_bins, inst.n_cells
     rows = []
     for ci, case in enumerate(cases):
         mag, n_co = float(case["mag"]), int(case["readout_ms"])
-        f0 = float(counts_per_cell(mag, ins.counts_per_cell_mag7)) * n_co
+        f0 = float(inst.counts_per_cell(mag)) * n_co
         for oi, off_nm in enumerate(np.asarray(offsets_nm, dtype=np.float64)):
             delta = torch.full((1, nc), off_nm * 1e-9, dtype=torch.float64)
             mu = expected_counts(delta, torch.tensor([f0], dtype=torch.float64), v_true, lam,
@@ -168,7 +157,7 @@ def bias_table(
                     photon=e.photon, readout=e.readout,
                 )  # fmt: skip
                 for corr in (False, True):
-                    fe = estimate_fringes(counts, mats, bias_correction=corr, **fit_opts)
+                    fe = inst.estimate(counts, mats, bias_correction=corr)
                     ok = ~fe.lock_lost
                     d = (fe.delay_m[ok] * 1e9 - off_nm).numpy()
                     v = (fe.visibility[ok] - v_true).numpy()

@@ -386,6 +386,34 @@ def write_schedule(sched: Schedule, cfg: Config, out_dir, seed: int) -> dict[str
     return paths
 
 
+def write_schedule_dir(sched: Schedule, cfg: Config, out_dir, seed: int, **summary_extra) -> dict:
+    """Write a complete schedule directory: the four tables, ``summary.json``, ``config.toml``.
+
+    The one writer of schedule directories (``simsim schedule``, the demo, the studies).  The
+    resolved ``config.toml`` is written last: its presence with the right text marks a complete
+    directory (:func:`studies.common.ensure_schedule` reuses such a directory).
+
+    Returns
+    -------
+    dict
+        The summary written: the schedule's figures (:func:`summarize`), ``seed`` and
+        ``summary_extra`` (e.g. the command line and the creation time).
+    """
+    from pathlib import Path
+
+    from fullsim.mission.config import dump_config
+    from fullsim.mission.io import write_json_atomic, write_text_atomic
+
+    out = Path(out_dir)
+    out.mkdir(parents=True, exist_ok=True)
+    (out / "config.toml").unlink(missing_ok=True)
+    write_schedule(sched, cfg, out, seed)
+    summary = {**sched.summary, "seed": int(seed), **summary_extra}
+    write_json_atomic(out / "summary.json", summary)
+    write_text_atomic(out / "config.toml", dump_config(cfg))
+    return summary
+
+
 def read_schedule(sched_dir):
     """Read a schedule directory written by ``simsim schedule``.
 
