@@ -175,37 +175,7 @@ def prepare_batch(
     breg = rows_apriori[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
 
     t_tile = rows_true["t_tile_s"].to_numpy(np.float64)
-    t0_tile = rows_true["t_start_s"].to_numpy(np.float64) - t_tile - lead_ms * 1e-3
-    pos = geometry.design_m
-    if e.as_built:
-        pos = as_built_positions_m(geometry, seed, sc.as_built_sigma_m)
-    step_s = step_ms * 1e-3
-    freq = T(vibration_frequencies_hz(seed, sc.vibration_fmin_hz, sc.vibration_fmax_hz))
-    if step_ms == 1.0 and n_sub == ins.substeps:
-        # Full simulator: instantaneous values at the sub-steps, discrete mean for the gauges.
-        sub_factor = torch.ones_like(freq)
-        mean_factor = vibration_mean_factor(freq, n_sub, step_s)
-    else:
-        # One sub-step stands for the whole step: every quantity is a step average.
-        sub_factor = vibration_interval_factor(freq, step_s / n_sub)
-        mean_factor = vibration_interval_factor(freq, step_s)
-    gauge0, gauge_jac_t = gauge_linearisation(T(pos), geometry)
-    static = GenStatic(
-        t0_tile_s=T(t0_tile),
-        s_body=T(s_true_body),
-        positions_m=T(pos),
-        vib_freq_hz=freq,
-        vib_phase_rad=T(vibration_phases_rad(seed, rows_true["tile_id"].to_numpy())),
-        vib_amplitude_m=sc.vibration_amplitude_m if e.vibration else 0.0,
-        rock_amplitude_rad=sc.rock_amplitude_arcsec * ARCSEC_RAD if e.rocking else 0.0,
-        rock_slot_s=sc.rock_slot_s,
-        n_sub=n_sub,
-        step_s=step_s,
-        vib_sub_factor=sub_factor,
-        vib_mean_factor=mean_factor,
-        gauge0_m=gauge0,
-        gauge_jac_t=gauge_jac_t,
-    )
+    static = _gen_static(cfg, seed, rows_true, s_true_body, geometry, step_ms, n_sub, T)
 
     zero = T(delay_line_zero_points_m(seed, e.delay_line_zero_sigma_m))
     uncal = T(
@@ -251,6 +221,44 @@ def prepare_batch(
         lead_ms=lead_ms,
         integ_ms=integ_ms,
         closure_limit=max(_CLOSURE_FLAG_FACTOR * closure_expected, 1e-9),
+    )
+
+
+def _gen_static(cfg, seed, rows_true, s_true_body, geometry, step_ms, n_sub, T) -> GenStatic:
+    """GEN's static truth of a batch: geometry, motions and the gauges' linearisation."""
+    e, ins, sc = cfg.errors, cfg.instrument, cfg.spacecraft
+    lead_ms = ins.lead_in_ms
+    t_tile = rows_true["t_tile_s"].to_numpy(np.float64)
+    t0_tile = rows_true["t_start_s"].to_numpy(np.float64) - t_tile - lead_ms * 1e-3
+    pos = geometry.design_m
+    if e.as_built:
+        pos = as_built_positions_m(geometry, seed, sc.as_built_sigma_m)
+    step_s = step_ms * 1e-3
+    freq = T(vibration_frequencies_hz(seed, sc.vibration_fmin_hz, sc.vibration_fmax_hz))
+    if step_ms == 1.0 and n_sub == ins.substeps:
+        # Full simulator: instantaneous values at the sub-steps, discrete mean for the gauges.
+        sub_factor = torch.ones_like(freq)
+        mean_factor = vibration_mean_factor(freq, n_sub, step_s)
+    else:
+        # One sub-step stands for the whole step: every quantity is a step average.
+        sub_factor = vibration_interval_factor(freq, step_s / n_sub)
+        mean_factor = vibration_interval_factor(freq, step_s)
+    gauge0, gauge_jac_t = gauge_linearisation(T(pos), geometry)
+    return GenStatic(
+        t0_tile_s=T(t0_tile),
+        s_body=T(s_true_body),
+        positions_m=T(pos),
+        vib_freq_hz=freq,
+        vib_phase_rad=T(vibration_phases_rad(seed, rows_true["tile_id"].to_numpy())),
+        vib_amplitude_m=sc.vibration_amplitude_m if e.vibration else 0.0,
+        rock_amplitude_rad=sc.rock_amplitude_arcsec * ARCSEC_RAD if e.rocking else 0.0,
+        rock_slot_s=sc.rock_slot_s,
+        n_sub=n_sub,
+        step_s=step_s,
+        vib_sub_factor=sub_factor,
+        vib_mean_factor=mean_factor,
+        gauge0_m=gauge0,
+        gauge_jac_t=gauge_jac_t,
     )
 
 

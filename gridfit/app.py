@@ -23,7 +23,7 @@ import pandas as pd
 from fullsim.mission.config import Config, dump_config, load_config
 from gridfit.export import ecliptic_to_icrs
 from gridfit.score import catalog_table
-from gridfit.solver import BASELINE_OPTIONS, solve
+from gridfit.solver import BASELINE_OPTIONS, GridSolution, solve
 from gridfit.synthetic import synthetic_delays
 
 __all__ = ["run_gridfit", "SUMMARY_KEYS"]
@@ -163,21 +163,54 @@ def run_gridfit(
         Bad inputs (missing files, NaNs, unknown ids, non-positive formal errors, a network
         that is not connected, ...), before anything is written.
     """
-    from fullsim.mission.io import (
-        code_version,
-        command_line,
-        provenance,
-        replace_durably,
-        temp_path,
-        write_json_atomic,
-        write_parquet,
-        write_text_atomic,
-    )
-    from fullsim.mission.schedule import read_schedule
-    from gridfit.plots import plot_errors
+    from fullsim.mission.io import provenance
 
     t0 = time.perf_counter()
-    out = Path(out_dir)
+    sched, cfg, seed, t_ref_s = _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config,
+                                        seed, baseline_length)  # fmt: skip
+    tiles_true = None
+    if delays_path is not None:
+        delays = _read_delays(Path(delays_path))
+        source = {"delays": str(delays_path)}
+    else:
+        delays, tiles_true = synthetic_delays(
+            sched["obs_true"], sched["catalog_true"], t_ref_s, synthetic_sigma_nm * 1e-9, seed
+        )
+        source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
+    g = cfg.gridfit
+    sol = solve(
+        delays,
+        sched["catalog_apriori"],
+        t_ref_s,
+        sched["obs_apriori"],
+        baseline_length=g.baseline_length,
+        tolerance_uas=g.tolerance_uas,
+        max_iterations=g.max_iterations,
+        progress=progress,
+    )
+    cat_df, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    summary = {
+        **_solution_summary(sol),
+        "tolerance_uas": g.tolerance_uas,
+        "t_ref_s": t_ref_s,
+        **{k: v for k, v in sc.items()},
+        **source,
+    }
+    meta_out = provenance(cfg, seed, "gridfit", t_ref_s=t_ref_s, gauge=sol.gauge, **source)
+    tables = {
+        "catalog_estimated.parquet": cat_df,
+        "tiles_estimated.parquet": sol.tiles_frame(),
+    }
+    if tiles_true is not None:
+        tables.update({"delays_synthetic.parquet": delays, "tiles_true.parquet": tiles_true})
+    return _write_outputs(Path(out_dir), tables, meta_out, sol, sc, cfg, seed, t_ref_s, summary,
+                          t0)  # fmt: skip
+
+
+def _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config, seed, baseline_length):
+    """Validate the arguments; read the schedule; resolve the configuration and the seed."""
+    from fullsim.mission.schedule import read_schedule
+
     sdir = Path(schedule_dir)
     if (delays_path is None) == (synthetic_sigma_nm is None):
         raise ValueError("give exactly one of a delay file (--delays) and --synthetic-sigma-nm")
@@ -199,32 +232,12 @@ def run_gridfit(
         cfg = cfg.with_overrides(gridfit={"baseline_length": baseline_length})
     seed = cfg.run.seed if seed is None else int(seed)
     t_ref_s = float(meta.get("t_ref_s", 0.5 * cfg.schedule.mission_years * 365.25 * 86400.0))
+    return sched, cfg, seed, t_ref_s
 
-    tiles_true = None
-    if delays_path is not None:
-        delays = _read_delays(Path(delays_path))
-        source = {"delays": str(delays_path)}
-    else:
-        delays, tiles_true = synthetic_delays(
-            sched["obs_true"], sched["catalog_true"], t_ref_s, synthetic_sigma_nm * 1e-9, seed
-        )
-        source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
 
-    g = cfg.gridfit
-    sol = solve(
-        delays,
-        sched["catalog_apriori"],
-        t_ref_s,
-        sched["obs_apriori"],
-        baseline_length=g.baseline_length,
-        tolerance_uas=g.tolerance_uas,
-        max_iterations=g.max_iterations,
-        progress=progress,
-    )
-    cat_df, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
-    tiles_df = sol.tiles_frame()
-
-    summary = {
+def _solution_summary(sol: GridSolution) -> dict:
+    """The solution's figures of ``summary.json`` (status, χ², updates, gauge, timings...)."""
+    return {
         "n_observations": sol.n_observations,
         "n_stars": sol.n_stars,
         "n_tiles": sol.n_tiles,
@@ -237,7 +250,6 @@ def run_gridfit(
         "chi2_reduced": sol.chi2_reduced,
         "max_last_update_uas": sol.max_last_update_uas,
         "update_history_uas": sol.update_history_uas,
-        "tolerance_uas": g.tolerance_uas,
         "baseline_length": sol.baseline_length,
         "global_length_m": sol.global_length_m,
         "global_length_sigma_m": sol.global_length_sigma_m,
@@ -246,38 +258,33 @@ def run_gridfit(
         "timings": sol.timings,
         "n_obs_flagged": sol.n_obs_flagged,
         "n_tiles_excluded": int(len(sol.excluded_tiles)),
-        "t_ref_s": t_ref_s,
-        **{k: v for k, v in sc.items()},
-        **source,
     }
-    meta_out = provenance(cfg, seed, "gridfit", t_ref_s=t_ref_s, gauge=sol.gauge, **source)
-    names = [
-        "catalog_estimated.parquet",
-        "tiles_estimated.parquet",
-        "catalog_estimated.ecsv",
-        "errors.png",
-        "config.toml",
-        "summary.json",
-    ]
-    if tiles_true is not None:
-        names += ["delays_synthetic.parquet", "tiles_true.parquet"]
+
+
+def _write_outputs(out: Path, tables, meta_out, sol, sc, cfg, seed, t_ref_s, summary, t0):
+    """Write every output under a temporary name, then rename them all (all or nothing)."""
+    from fullsim.mission.io import (
+        code_version,
+        command_line,
+        replace_durably,
+        temp_path,
+        write_json_atomic,
+        write_parquet,
+        write_text_atomic,
+    )
+    from gridfit.plots import plot_errors
+
+    cat_df = tables["catalog_estimated.parquet"]
+    names = [*tables, "catalog_estimated.ecsv", "errors.png", "config.toml", "summary.json"]
     final = {n: out / n for n in names}
     tmp = {n: temp_path(p) for n, p in final.items()}
     out.mkdir(parents=True, exist_ok=True)
+    kind = {"delays_synthetic.parquet": "delays"}
     try:
-        write_parquet(
-            cat_df, tmp["catalog_estimated.parquet"], {**meta_out, "table": "catalog_estimated"}
-        )
-        write_parquet(
-            tiles_df, tmp["tiles_estimated.parquet"], {**meta_out, "table": "tiles_estimated"}
-        )
-        if tiles_true is not None:
-            write_parquet(delays, tmp["delays_synthetic.parquet"], {**meta_out, "table": "delays"})
-            write_parquet(
-                tiles_true, tmp["tiles_true.parquet"], {**meta_out, "table": "tiles_true"}
-            )
+        for n, df in tables.items():
+            write_parquet(df, tmp[n], {**meta_out, "table": kind.get(n, n.split(".")[0])})
         ecsv_meta = {
-            "description": "SIMsim grid solution (SPEC 13): estimated catalog at t_ref",
+            "description": "SIMsim grid solution (model §13): estimated catalog at t_ref",
             "frame": "ecliptic: BarycentricMeanEcliptic(equinox=J2000); ra/dec: ICRS",
             "t_ref_s": t_ref_s,
             "epoch": "t_ref, seconds from mission start (mission midpoint)",

@@ -231,6 +231,42 @@ def _pseudo_peripheral_levels(adj) -> np.ndarray:
     return d1.astype(np.int64)
 
 
+def _merge_levels(lev_sizes: np.ndarray, min_block_stars: int) -> np.ndarray:
+    """Block of each breadth-first level: consecutive levels of at least ``min_block_stars``.
+
+    Merged levels keep the matrix block tridiagonal; the first block also carries the
+    gauge-fixing patch, which needs a few stars.
+    """
+    block_of_level = np.empty(len(lev_sizes), dtype=np.int64)
+    k, acc = 0, 0
+    for lev, size in enumerate(lev_sizes):
+        if acc >= min_block_stars:
+            k, acc = k + 1, 0
+        block_of_level[lev] = k
+        acc += size
+    if acc < min_block_stars and k > 0:
+        block_of_level[block_of_level == k] = k - 1
+    return block_of_level
+
+
+def _block_targets(ka, kb, usa, usb, bstart, bstop, n_blocks) -> list:
+    """Where each unique star pair's 5×5 block goes: (kind, block, pair ids, flat indices)."""
+    targets = []
+    comps = np.arange(5)
+    for k in range(n_blocks):
+        for kind, sel in (("diag", (ka == k) & (kb == k)), ("sub", (ka == k + 1) & (kb == k))):
+            u_idx = np.flatnonzero(sel)
+            if kind == "sub" and k == n_blocks - 1:
+                continue
+            la = usa[u_idx] - (bstart[k + 1] if kind == "sub" else bstart[k])
+            lb = usb[u_idx] - bstart[k]
+            ncols = 5 * (bstop[k] - bstart[k])
+            rows = 5 * la[:, None, None] + comps[None, :, None]
+            cols = 5 * lb[:, None, None] + comps[None, None, :]
+            targets.append((kind, k, u_idx, (rows * ncols + cols).reshape(-1, 25)))
+    return targets
+
+
 def _build_network(
     star_obs0: np.ndarray,
     tile_obs: np.ndarray,
@@ -273,19 +309,7 @@ def _build_network(
             "The grid needs one linked network of overlapping fields"
         )
     levels = _pseudo_peripheral_levels(adj) if n_s > 1 else np.zeros(1, dtype=np.int64)
-    # Merge consecutive levels into blocks of at least min_block_stars (still tridiagonal);
-    # the first block also carries the gauge-fixing patch, which needs a few stars.
-    lev_sizes = np.bincount(levels)
-    block_of_level = np.empty(len(lev_sizes), dtype=np.int64)
-    k, acc = 0, 0
-    for lev, size in enumerate(lev_sizes):
-        if acc >= min_block_stars:
-            k, acc = k + 1, 0
-        block_of_level[lev] = k
-        acc += size
-    if acc < min_block_stars and k > 0:
-        block_of_level[block_of_level == k] = k - 1
-        k -= 1
+    block_of_level = _merge_levels(np.bincount(levels), min_block_stars)
     blk_old = block_of_level[levels]
     perm = np.lexsort((np.arange(n_s), levels, blk_old))  # perm[new] = old
     inv = np.empty(n_s, dtype=np.int64)
@@ -312,19 +336,7 @@ def _build_network(
     ka, kb = blk[usa], blk[usb]
     if np.any((ka - kb > 1) | (ka < kb)):
         raise AssertionError("breadth-first ordering left a coupling outside the tridiagonal")
-    targets = []
-    comps = np.arange(5)
-    for k in range(n_blocks):
-        for kind, sel in (("diag", (ka == k) & (kb == k)), ("sub", (ka == k + 1) & (kb == k))):
-            u_idx = np.flatnonzero(sel)
-            if kind == "sub" and k == n_blocks - 1:
-                continue
-            la = usa[u_idx] - (bstart[k + 1] if kind == "sub" else bstart[k])
-            lb = usb[u_idx] - bstart[k]
-            ncols = 5 * (bstop[k] - bstart[k])
-            rows = 5 * la[:, None, None] + comps[None, :, None]
-            cols = 5 * lb[:, None, None] + comps[None, None, :]
-            targets.append((kind, k, u_idx, (rows * ncols + cols).reshape(-1, 25)))
+    targets = _block_targets(ka, kb, usa, usb, bstart, bstop, n_blocks)
     net = _Network(
         n_s=n_s,
         n_t=n_t,

@@ -116,8 +116,7 @@ def run_feedforward(
     """
     import torch
 
-    from fullsim.mission.io import provenance, read_parquet, write_parquet
-    from fullsim.mission.schedule import SCHEDULE_FILES
+    from fullsim.mission.io import provenance, write_parquet
     from fullsim.run import simulate_batch
     from studies.study_plots import plot_feedforward, plot_fringes
 
@@ -127,26 +126,7 @@ def run_feedforward(
     t0 = time.perf_counter()
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
-    if o["schedule_dir"]:
-        sdir = Path(o["schedule_dir"])
-        missing = [n for n in SCHEDULE_FILES if not (sdir / n).is_file()]
-        if missing:
-            raise ValueError(f"schedule_dir {str(sdir)!r}: missing {', '.join(missing)}")
-    else:
-        sdir, _ = ensure_schedule(cfg, seed, out / "schedule")
-    obs_t = read_parquet(sdir / "schedule_true.parquet")
-    obs_a = read_parquet(sdir / "schedule_apriori.parquet")
-    mags = read_parquet(sdir / "catalog_true.parquet")["mag"].to_numpy(np.float64)
-    obs_id = pick_observation(obs_t, cfg.schedule.n_tiles) if o["obs_id"] < 0 else o["obs_id"]
-    pos = np.flatnonzero(obs_t["obs_id"].to_numpy() == obs_id)
-    if len(pos) != 1:
-        raise ValueError(
-            f"study option obs_id = {obs_id}: not in the schedule (0..{len(obs_t) - 1})"
-        )
-    rows_t = obs_t.iloc[pos].reset_index(drop=True)
-    rows_a = obs_a.iloc[pos].reset_index(drop=True)
-    gm = mags[np.stack([rows_t["guide_a_id"].to_numpy(), rows_t["guide_b_id"].to_numpy()], 1)]
-    starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+    obs_id, rows_t, rows_a, gm, starts, sdir = _observation(cfg, seed, o, out)
     t_sim = time.perf_counter()
     with torch.no_grad():
         res = simulate_batch(
@@ -154,49 +134,10 @@ def run_feedforward(
             all_tile_starts_s=starts,
         )  # fmt: skip
     sim_s = time.perf_counter() - t_sim
-
-    ro = res.readouts.merge(res.closure[["readout", "closure_rms_m"]], on="readout", how="left")
-    t_start = float(rows_t["t_start_s"].iloc[0])
-    good = ~ro["lock_lost"].to_numpy(bool)
-    d = ro["dreg_m"].to_numpy()
-    # Deviations from the first readout first: d_reg is ~1 m, its scatter ~nm.
-    dev = d - d[0]
-    mean_dev = dev[good].mean()
-    ro["t_rel_s"] = ro["t_s"] - t_start
-    ro["dreg_minus_mean_nm"] = 1e9 * (dev - mean_dev)
-    ro["resid_wl_nm"] = 1e9 * ro["resid_wl_m"]
-    ro["resid_true_nm"] = 1e9 * ro["resid_true_m"]
-    dl = res.delays
-    n_co = int(round((ro["t_s"].iloc[1] - ro["t_s"].iloc[0]) * 1e3)) if len(ro) > 1 else 1
-    mid = int(res.fringes["readout"].iloc[0])
-    resid_mid = float(ro.loc[ro["readout"] == mid, "resid_true_m"].iloc[0])
-    mag = float(rows_t["mag"].iloc[0])
+    ro, summary_fig, resid_mid, t_start = _readout_table(res, rows_t, obs_id)
+    n_co, mid, mag = summary_fig["n_coadd"], summary_fig["fringe_readout"], summary_fig["mag"]
     fr, curves, _ = _fringe_curves(cfg, res.fringes, n_co, mag, resid_mid)
-
-    rw = ro.loc[good, "resid_wl_m"].to_numpy()
-    err_wl = rw - ro.loc[good, "resid_true_m"].to_numpy()
-    clos = ro["closure_rms_m"].to_numpy()
-    summary_fig = {
-        "obs_id": int(obs_id),
-        "tile_id": int(rows_t["tile_id"].iloc[0]),
-        "star_id": int(rows_t["star_id"].iloc[0]),
-        "mag": mag,
-        "offset_az": float(rows_t["offset_az"].iloc[0]),
-        "offset_el": float(rows_t["offset_el"].iloc[0]),
-        "n_coadd": n_co,
-        "n_readouts": int(dl["n_readouts"].iloc[0]),
-        "n_lock_lost": int((~good).sum()),
-        "dreg_rms_nm": float(1e9 * np.sqrt(np.mean((dev[good] - mean_dev) ** 2))),
-        "formal_error_nm": float(1e9 * dl["sigma_m"].iloc[0]),
-        "resid_wl_mean_nm": float(1e9 * rw.mean()),
-        "resid_wl_rms_nm": float(1e9 * np.sqrt(np.mean(rw**2))),
-        "resid_wl_range_nm": [float(1e9 * rw.min()), float(1e9 * rw.max())],
-        "resid_wl_error_rms_nm": float(1e9 * np.sqrt(np.mean(err_wl**2))),
-        "closure_rms_nm": float(1e9 * np.sqrt(np.mean(clos**2))),
-        "closure_max_nm": float(1e9 * dl["closure_max_m"].iloc[0]),
-        "flags": int(dl["flags"].iloc[0]),
-        "fringe_readout": mid,
-    }
+    dl = res.delays
     files = {"config.toml": write_resolved_config(out, cfg)}
     cols = ["obs_id", "readout", "t_s", "t_rel_s", "dreg_m", "dreg_minus_mean_nm",
             "resid_wl_nm", "resid_true_nm", "resid_wl_m", "resid_true_m", "d_meas_m",
@@ -235,3 +176,77 @@ def run_feedforward(
         "outputs": files,
     }
     return write_summary(out, summary)
+
+
+def _observation(cfg: Config, seed: int, o: dict, out: Path):
+    """The study's observation: its schedule rows, guide magnitudes and tile starts."""
+    from fullsim.mission.io import read_parquet
+    from fullsim.mission.schedule import SCHEDULE_FILES
+
+    if o["schedule_dir"]:
+        sdir = Path(o["schedule_dir"])
+        missing = [n for n in SCHEDULE_FILES if not (sdir / n).is_file()]
+        if missing:
+            raise ValueError(f"schedule_dir {str(sdir)!r}: missing {', '.join(missing)}")
+    else:
+        sdir, _ = ensure_schedule(cfg, seed, out / "schedule")
+    obs_t = read_parquet(sdir / "schedule_true.parquet")
+    obs_a = read_parquet(sdir / "schedule_apriori.parquet")
+    mags = read_parquet(sdir / "catalog_true.parquet")["mag"].to_numpy(np.float64)
+    obs_id = pick_observation(obs_t, cfg.schedule.n_tiles) if o["obs_id"] < 0 else o["obs_id"]
+    pos = np.flatnonzero(obs_t["obs_id"].to_numpy() == obs_id)
+    if len(pos) != 1:
+        raise ValueError(
+            f"study option obs_id = {obs_id}: not in the schedule (0..{len(obs_t) - 1})"
+        )
+    rows_t = obs_t.iloc[pos].reset_index(drop=True)
+    rows_a = obs_a.iloc[pos].reset_index(drop=True)
+    gm = mags[np.stack([rows_t["guide_a_id"].to_numpy(), rows_t["guide_b_id"].to_numpy()], 1)]
+    starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+    return obs_id, rows_t, rows_a, gm, starts, sdir
+
+
+def _readout_table(res, rows_t: pd.DataFrame, obs_id: int):
+    """Per-readout table of the observation and its summary figures."""
+    ro = res.readouts.merge(res.closure[["readout", "closure_rms_m"]], on="readout", how="left")
+    t_start = float(rows_t["t_start_s"].iloc[0])
+    good = ~ro["lock_lost"].to_numpy(bool)
+    d = ro["dreg_m"].to_numpy()
+    # Deviations from the first readout first: d_reg is ~1 m, its scatter ~nm.
+    dev = d - d[0]
+    mean_dev = dev[good].mean()
+    ro["t_rel_s"] = ro["t_s"] - t_start
+    ro["dreg_minus_mean_nm"] = 1e9 * (dev - mean_dev)
+    ro["resid_wl_nm"] = 1e9 * ro["resid_wl_m"]
+    ro["resid_true_nm"] = 1e9 * ro["resid_true_m"]
+    dl = res.delays
+    n_co = int(round((ro["t_s"].iloc[1] - ro["t_s"].iloc[0]) * 1e3)) if len(ro) > 1 else 1
+    mid = int(res.fringes["readout"].iloc[0])
+    resid_mid = float(ro.loc[ro["readout"] == mid, "resid_true_m"].iloc[0])
+    mag = float(rows_t["mag"].iloc[0])
+
+    rw = ro.loc[good, "resid_wl_m"].to_numpy()
+    err_wl = rw - ro.loc[good, "resid_true_m"].to_numpy()
+    clos = ro["closure_rms_m"].to_numpy()
+    summary_fig = {
+        "obs_id": int(obs_id),
+        "tile_id": int(rows_t["tile_id"].iloc[0]),
+        "star_id": int(rows_t["star_id"].iloc[0]),
+        "mag": mag,
+        "offset_az": float(rows_t["offset_az"].iloc[0]),
+        "offset_el": float(rows_t["offset_el"].iloc[0]),
+        "n_coadd": n_co,
+        "n_readouts": int(dl["n_readouts"].iloc[0]),
+        "n_lock_lost": int((~good).sum()),
+        "dreg_rms_nm": float(1e9 * np.sqrt(np.mean((dev[good] - mean_dev) ** 2))),
+        "formal_error_nm": float(1e9 * dl["sigma_m"].iloc[0]),
+        "resid_wl_mean_nm": float(1e9 * rw.mean()),
+        "resid_wl_rms_nm": float(1e9 * np.sqrt(np.mean(rw**2))),
+        "resid_wl_range_nm": [float(1e9 * rw.min()), float(1e9 * rw.max())],
+        "resid_wl_error_rms_nm": float(1e9 * np.sqrt(np.mean(err_wl**2))),
+        "closure_rms_nm": float(1e9 * np.sqrt(np.mean(clos**2))),
+        "closure_max_nm": float(1e9 * dl["closure_max_m"].iloc[0]),
+        "flags": int(dl["flags"].iloc[0]),
+        "fringe_readout": mid,
+    }
+    return ro, summary_fig, resid_mid, t_start

@@ -24,6 +24,7 @@ import numpy as np
 import pandas as pd
 
 from fullsim.mission.config import Config, config_from_dict, dump_config
+from fullsim.mission.delayfile import FLAG_LOCK_LOSS
 from fullsim.mission.io import (
     code_version,
     command_line,
@@ -197,41 +198,19 @@ def run_mission(
         raise ValueError(f"--fidelity {fidelity!r}: allowed {', '.join(FIDELITIES)}")
     if batch < 1 or batch > 100_000:
         raise ValueError(f"--batch {batch}: must be between 1 and 100000")
-    if device.startswith("cuda"):
-        import torch
-
-        if not torch.cuda.is_available():
-            raise ValueError(f"--device {device!r}: CUDA is not available on this machine")
-    elif device != "cpu":
-        raise ValueError(f"--device {device!r}: allowed cpu or cuda")
+    _check_device(device)
     sdir = Path(schedule_dir)
     missing = [n for n in SCHEDULE_FILES if not (sdir / n).is_file()]
     if missing:
         raise ValueError(f"--schedule {str(sdir)!r}: missing {', '.join(missing)}")
     t0 = time.perf_counter()
     obs_t = read_parquet(sdir / "schedule_true.parquet")
-    sel = np.arange(len(obs_t))
-    if tiles is not None:
-        known = np.unique(obs_t["tile_id"].to_numpy())
-        unknown = np.setdiff1d(tiles, known)
-        if len(unknown):
-            raise ValueError(
-                f"--tiles: tile(s) {unknown[:10].tolist()} have no observations in this "
-                f"schedule (tile ids run 0..{known.max()})"
-            )
-        sel = np.flatnonzero(np.isin(obs_t["tile_id"].to_numpy(), tiles))
+    sel = _select_tiles(obs_t, tiles)
     digest = _schedule_digest(sdir)
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
     config_toml = dump_config(cfg)
     config_json = json.dumps(cfg.model_dump(mode="json"), sort_keys=True)
-    fingerprint = {
-        "fidelity": fidelity,
-        "seed": int(seed),
-        "schedule_sha256": digest,
-        "code_version": code_version().replace(".dirty", ""),
-        "device": device,
-    }
     tasks = [
         TaskSpec(
             task_id=k,
@@ -248,47 +227,19 @@ def run_mission(
         )
         for k, a in enumerate(range(0, len(sel), batch))
     ]
-    extra_tables = {}
+    extra_tables: dict[str, pd.DataFrame] = {}
     if diagnostics:
-        # Diagnostics are for a few observations: run in-process and keep every table.
-        obs_a = read_parquet(sdir / "schedule_apriori.parquet")
-        mags = read_parquet(sdir / "catalog_true.parquet")["mag"].to_numpy(np.float64)
-        starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
-        parts: dict[str, list[pd.DataFrame]] = {
-            "delays": [],
-            "readouts": [],
-            "closure": [],
-            "fringes": [],
-        }
-        import torch
-        from tqdm import tqdm
-
-        # One thread, as in the runner's workers: the kernels are batched and per-op bound.
-        torch.set_num_threads(1)
-        for task in tqdm(tasks, desc=f"{fidelity}sim batches", disable=not progress):
-            ids = np.asarray(task.params["obs_ids"])
-            res = _simulate(
-                cfg,
-                seed,
-                fidelity,
-                obs_t.iloc[ids].reset_index(drop=True),
-                obs_a.iloc[ids].reset_index(drop=True),
-                mags,
-                device,
-                True,
-                starts,
-            )
-            res.delays["sim_steps"] = np.int64(res.obs_ms // len(ids))
-            parts["delays"].append(res.delays)
-            for name in ("readouts", "closure", "fringes"):
-                if getattr(res, name, None) is not None:
-                    parts[name].append(getattr(res, name))
-        delays = pd.concat(parts["delays"], ignore_index=True)
-        extra_tables = {
-            n: pd.concat(v, ignore_index=True) for n, v in parts.items() if n != "delays" and v
-        }
+        delays, extra_tables = _run_in_process(cfg, seed, fidelity, sdir, obs_t, tasks, device,
+                                               progress)  # fmt: skip
         n_skipped, n_workers_used, threads = 0, 0, 1
     else:
+        fingerprint = {
+            "fidelity": fidelity,
+            "seed": int(seed),
+            "schedule_sha256": digest,
+            "code_version": code_version().replace(".dirty", ""),
+            "device": device,
+        }
         result = run_tasks(
             out / "run",
             tasks,
@@ -320,9 +271,15 @@ def run_mission(
     for name, df in extra_tables.items():
         write_parquet(df, out / f"{name}.parquet", {**meta, "table": name})
     write_text_atomic(out / "config.toml", config_toml)
-    wall = time.perf_counter() - t0
-    from fullsim.mission.delayfile import FLAG_LOCK_LOSS
+    summary = _summary(cfg, seed, fidelity, device, batch, delays, steps, len(tasks), n_skipped,
+                       n_workers_used, threads, digest, time.perf_counter() - t0)  # fmt: skip
+    write_json_atomic(out / "summary.json", summary)
+    return summary
 
+
+def _summary(cfg, seed, fidelity, device, batch, delays, steps, n_tasks, n_skipped,
+             n_workers_used, threads, digest, wall) -> dict:  # fmt: skip
+    """The run's ``summary.json``: counts, throughput of this invocation, provenance."""
     summary = {
         "fidelity": fidelity,
         "n_observations": int(len(delays)),
@@ -331,7 +288,7 @@ def run_mission(
         "batch": int(batch),
         "seed": int(seed),
         "wall_s": wall,
-        "n_tasks": len(tasks),
+        "n_tasks": n_tasks,
         "n_tasks_skipped": int(n_skipped),
         "n_workers": int(n_workers_used),
         "threads_per_worker": int(threads),
@@ -340,12 +297,73 @@ def run_mission(
         "command": command_line(),
         "created": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
     }
-    if fidelity == "full":
-        summary["obs_ms_simulated"] = steps
-        summary["obs_ms_per_s"] = steps / wall
-    else:
-        summary["obs_steps_simulated"] = steps
-        summary["obs_steps_per_s"] = steps / wall
+    unit = "ms" if fidelity == "full" else "steps"
+    summary[f"obs_{unit}_simulated"] = steps
+    summary[f"obs_{unit}_per_s"] = steps / wall
+    if fidelity == "fast":
         summary["step_ms"] = cfg.fastsim.step_ms
-    write_json_atomic(out / "summary.json", summary)
     return summary
+
+
+def _check_device(device: str) -> None:
+    """Refuse a device this machine does not have (before anything is written)."""
+    if device.startswith("cuda"):
+        import torch
+
+        if not torch.cuda.is_available():
+            raise ValueError(f"--device {device!r}: CUDA is not available on this machine")
+    elif device != "cpu":
+        raise ValueError(f"--device {device!r}: allowed cpu or cuda")
+
+
+def _select_tiles(obs_t: pd.DataFrame, tiles: np.ndarray | None) -> np.ndarray:
+    """Row indices of the observations of ``tiles`` (all when None); unknown tiles refused."""
+    if tiles is None:
+        return np.arange(len(obs_t))
+    known = np.unique(obs_t["tile_id"].to_numpy())
+    unknown = np.setdiff1d(tiles, known)
+    if len(unknown):
+        raise ValueError(
+            f"--tiles: tile(s) {unknown[:10].tolist()} have no observations in this "
+            f"schedule (tile ids run 0..{known.max()})"
+        )
+    return np.flatnonzero(np.isin(obs_t["tile_id"].to_numpy(), tiles))
+
+
+def _run_in_process(cfg, seed, fidelity, sdir, obs_t, tasks, device, progress):
+    """Diagnostics runs (a few observations): in-process, keeping every per-readout table."""
+    import torch
+    from tqdm import tqdm
+
+    obs_a = read_parquet(sdir / "schedule_apriori.parquet")
+    mags = read_parquet(sdir / "catalog_true.parquet")["mag"].to_numpy(np.float64)
+    starts = tile_starts(obs_t) if cfg.errors.walk_mode == "mission" else None
+    parts: dict[str, list[pd.DataFrame]] = {
+        "delays": [],
+        "readouts": [],
+        "closure": [],
+        "fringes": [],
+    }
+    # One thread, as in the runner's workers: the kernels are batched and per-op bound.
+    torch.set_num_threads(1)
+    for task in tqdm(tasks, desc=f"{fidelity}sim batches", disable=not progress):
+        ids = np.asarray(task.params["obs_ids"])
+        res = _simulate(
+            cfg,
+            seed,
+            fidelity,
+            obs_t.iloc[ids].reset_index(drop=True),
+            obs_a.iloc[ids].reset_index(drop=True),
+            mags,
+            device,
+            True,
+            starts,
+        )
+        res.delays["sim_steps"] = np.int64(res.obs_ms // len(ids))
+        parts["delays"].append(res.delays)
+        for name in ("readouts", "closure", "fringes"):
+            if getattr(res, name, None) is not None:
+                parts[name].append(getattr(res, name))
+    delays = pd.concat(parts["delays"], ignore_index=True)
+    extra = {n: pd.concat(v, ignore_index=True) for n, v in parts.items() if n != "delays" and v}
+    return delays, extra

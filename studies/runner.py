@@ -751,62 +751,19 @@ def run_tasks(
     t0 = time.perf_counter()
     _check_func(func)
     specs = _canonical_tasks(tasks)
-    fp = json.loads(_canonical_json(dict(fingerprint)))
-    if config_text is not None:
-        config_sha = _sha256_text(config_text)
-        if fp.get(CONFIG_HASH_KEY, config_sha) != config_sha:
-            raise ValueError(f"fingerprint[{CONFIG_HASH_KEY!r}] does not match config_text")
-        fp[CONFIG_HASH_KEY] = config_sha
+    fp = _resolve_fingerprint(fingerprint, config_text)
     fp_sha = fingerprint_sha256(fp)
 
     run_dir = Path(run_dir).resolve()
     (run_dir / PARTS_DIR).mkdir(parents=True, exist_ok=True)
     with _run_lock(run_dir):
-        discarded = False
-        try:
-            old = _load_manifest(run_dir)
-        except RunDirError:
-            if not overwrite:
-                raise
-            old, discarded = None, True
-        if old is not None and old.get("fingerprint_sha256") != fp_sha:
-            if not overwrite:
-                diff = _fingerprint_diff(old.get("fingerprint", {}), fp)
-                raise RunDirError(
-                    f"{run_dir} holds a run with another fingerprint (differs in: "
-                    f"{', '.join(diff) or '?'}); use a new run directory, or overwrite=True "
-                    f"to discard it"
-                )
-            old, discarded = None, True
+        old, discarded = _previous_run(run_dir, fp, fp_sha, config_text, overwrite)
+        parts, redone, todo = _plan(run_dir, specs, old, discarded, fp_sha)
         cfg_path = run_dir / CONFIG_NAME
-        if config_text is not None and cfg_path.exists() and old is None and not overwrite:
-            if cfg_path.read_text(encoding="utf-8") != config_text:
-                raise RunDirError(
-                    f"{cfg_path} holds another configuration; use a new run directory, or "
-                    f"overwrite=True"
-                )
-
-        old_parts = {} if old is None else old.get("parts", {})
-        parts: dict[str, dict] = {}
-        redone: dict[int, str] = {}
-        todo: list[TaskSpec] = []
-        for task in specs:
-            entry = old_parts.get(str(task.task_id))
-            reason = _part_reason(run_dir, entry, task, fp_sha)
-            if reason == "unrecorded" and discarded:
-                reason = "foreign"
-            if reason is None:
-                parts[str(task.task_id)] = dict(entry)
-            else:
-                todo.append(task)
-                if reason != "missing" or entry is not None:
-                    redone[task.task_id] = reason
-        _remove_stale(run_dir, {int(k) for k in parts})
         if config_text is not None and (
             not cfg_path.exists() or cfg_path.read_text(encoding="utf-8") != config_text
         ):
             _atomic_write_bytes(cfg_path, config_text.encode("utf-8"))
-
         manifest: dict[str, Any] = {
             "format": MANIFEST_FORMAT,
             "version": MANIFEST_VERSION,
@@ -820,37 +777,7 @@ def run_tasks(
         n_skipped = len(specs) - len(todo)
         if redone:
             logger.info("redoing %d parts: %s", len(redone), redone)
-
-        # Rewriting the manifest costs O(n_tasks); at most one rewrite per interval keeps a run of
-        # many small tasks linear, and a kill loses at most that interval's records (redone).
-        saved = {"t": -math.inf, "dirty": False}
-
-        def save(force: bool) -> None:
-            now = time.monotonic()
-            if saved["dirty"] and (force or now - saved["t"] >= manifest_interval_s):
-                manifest["complete"] = len(parts) == len(specs)
-                _save_manifest(run_dir, manifest)
-                saved.update(t=now, dirty=False)
-
-        def record(rec: Mapping[str, Any], task: TaskSpec) -> None:
-            path = run_dir / rec["path"]
-            try:
-                size = path.stat().st_size
-            except FileNotFoundError as exc:
-                raise RunDirError(
-                    f"{path}: written by a worker but not visible to the driver; the run "
-                    f"directory must be on a file system shared with the workers"
-                ) from exc
-            if rec["task_id"] != task.task_id or size != rec["size_bytes"]:
-                raise RunDirError(f"{path}: the worker's record does not match the file")
-            parts[str(task.task_id)] = {
-                **rec,
-                "task_sha256": task.sha256(),
-                "fingerprint_sha256": fp_sha,
-            }
-            saved["dirty"] = True
-            save(force=len(parts) == len(specs))
-
+        recorder = _Recorder(run_dir, manifest, len(specs), fp_sha, manifest_interval_s)
         payload_base = {"run_dir": str(run_dir), "fingerprint": fp, "fingerprint_sha256": fp_sha}
         w_used, t_used = 0, 1 if threads_per_worker is None else int(threads_per_worker)
         if todo:
@@ -858,29 +785,21 @@ def run_tasks(
 
             try:
                 with tqdm(
-                    total=len(specs),
-                    initial=n_skipped,
-                    desc=desc,
-                    unit="task",
+                    total=len(specs), initial=n_skipped, desc=desc, unit="task",
                     disable=not progress,
-                ) as bar:
+                ) as bar:  # fmt: skip
                     if scheduler == "synchronous" or n_workers == 0:
-                        _run_in_process(todo, func, payload_base, threads_per_worker, record, bar)
+                        _run_in_process(
+                            todo, func, payload_base, threads_per_worker, recorder.record, bar
+                        )
                     else:
                         w_used, t_used = _run_on_dask(
-                            todo,
-                            func,
-                            payload_base,
-                            scheduler,
-                            n_workers,
-                            threads_per_worker,
-                            record,
-                            bar,
-                            desc,
-                        )
+                            todo, func, payload_base, scheduler, n_workers, threads_per_worker,
+                            recorder.record, bar, desc,
+                        )  # fmt: skip
             finally:
                 # Whatever stopped the loop (a failed task, Ctrl-C), finished parts stay recorded.
-                save(force=True)
+                recorder.save(force=True)
     return RunResult(
         run_dir=run_dir,
         n_tasks=len(specs),
@@ -892,6 +811,106 @@ def run_tasks(
         n_workers=w_used,
         threads_per_worker=t_used,
     )
+
+
+def _resolve_fingerprint(fingerprint: Mapping[str, Any], config_text: str | None) -> dict:
+    """The canonical fingerprint, with the configuration's hash when a config text is given."""
+    fp = json.loads(_canonical_json(dict(fingerprint)))
+    if config_text is not None:
+        config_sha = _sha256_text(config_text)
+        if fp.get(CONFIG_HASH_KEY, config_sha) != config_sha:
+            raise ValueError(f"fingerprint[{CONFIG_HASH_KEY!r}] does not match config_text")
+        fp[CONFIG_HASH_KEY] = config_sha
+    return fp
+
+
+def _previous_run(run_dir: Path, fp, fp_sha, config_text, overwrite) -> tuple[dict | None, bool]:
+    """The earlier run's manifest if it can be resumed, and whether an earlier run was discarded."""
+    discarded = False
+    try:
+        old = _load_manifest(run_dir)
+    except RunDirError:
+        if not overwrite:
+            raise
+        old, discarded = None, True
+    if old is not None and old.get("fingerprint_sha256") != fp_sha:
+        if not overwrite:
+            diff = _fingerprint_diff(old.get("fingerprint", {}), fp)
+            raise RunDirError(
+                f"{run_dir} holds a run with another fingerprint (differs in: "
+                f"{', '.join(diff) or '?'}); use a new run directory, or overwrite=True "
+                f"to discard it"
+            )
+        old, discarded = None, True
+    cfg_path = run_dir / CONFIG_NAME
+    if config_text is not None and cfg_path.exists() and old is None and not overwrite:
+        if cfg_path.read_text(encoding="utf-8") != config_text:
+            raise RunDirError(
+                f"{cfg_path} holds another configuration; use a new run directory, or "
+                f"overwrite=True"
+            )
+    return old, discarded
+
+
+def _plan(run_dir: Path, specs, old, discarded: bool, fp_sha: str):
+    """Parts to keep, parts to redo (with why) and the tasks to run; stale files removed."""
+    old_parts = {} if old is None else old.get("parts", {})
+    parts: dict[str, dict] = {}
+    redone: dict[int, str] = {}
+    todo: list[TaskSpec] = []
+    for task in specs:
+        entry = old_parts.get(str(task.task_id))
+        reason = _part_reason(run_dir, entry, task, fp_sha)
+        if reason == "unrecorded" and discarded:
+            reason = "foreign"
+        if reason is None:
+            parts[str(task.task_id)] = dict(entry)
+        else:
+            todo.append(task)
+            if reason != "missing" or entry is not None:
+                redone[task.task_id] = reason
+    _remove_stale(run_dir, {int(k) for k in parts})
+    return parts, redone, todo
+
+
+class _Recorder:
+    """Records finished parts in the manifest, rewriting it at most once per interval.
+
+    Rewriting the manifest costs O(n_tasks); at most one rewrite per interval keeps a run of
+    many small tasks linear, and a kill loses at most that interval's records (redone).
+    """
+
+    def __init__(self, run_dir: Path, manifest: dict, n_specs: int, fp_sha: str, interval_s):
+        self.run_dir, self.manifest, self.n_specs = run_dir, manifest, n_specs
+        self.parts = manifest["parts"]
+        self.fp_sha, self.interval_s = fp_sha, interval_s
+        self.t, self.dirty = -math.inf, False
+
+    def save(self, force: bool) -> None:
+        now = time.monotonic()
+        if self.dirty and (force or now - self.t >= self.interval_s):
+            self.manifest["complete"] = len(self.parts) == self.n_specs
+            _save_manifest(self.run_dir, self.manifest)
+            self.t, self.dirty = now, False
+
+    def record(self, rec: Mapping[str, Any], task: TaskSpec) -> None:
+        path = self.run_dir / rec["path"]
+        try:
+            size = path.stat().st_size
+        except FileNotFoundError as exc:
+            raise RunDirError(
+                f"{path}: written by a worker but not visible to the driver; the run "
+                f"directory must be on a file system shared with the workers"
+            ) from exc
+        if rec["task_id"] != task.task_id or size != rec["size_bytes"]:
+            raise RunDirError(f"{path}: the worker's record does not match the file")
+        self.parts[str(task.task_id)] = {
+            **rec,
+            "task_sha256": task.sha256(),
+            "fingerprint_sha256": self.fp_sha,
+        }
+        self.dirty = True
+        self.save(force=len(self.parts) == self.n_specs)
 
 
 def _run_in_process(todo, func, payload_base, threads_per_worker, record, bar) -> None:

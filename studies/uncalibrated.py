@@ -83,6 +83,7 @@ from studies.common import (
     write_summary,
 )
 from studies.runner import TaskSpec, collect, run_tasks, sha256_file
+from studies.study_plots import plot_uncalibrated
 
 __all__ = [
     "DEFAULTS",
@@ -492,33 +493,41 @@ def run_uncalibrated(
     return _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, label)
 
 
-def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_label) -> dict:
-    from fullsim.mission.io import code_version
-    from studies.mission import run_mission
-    from studies.study_plots import plot_uncalibrated
+class _Sweep:
+    """The simulations and grid-fit tasks of one uncalibrated-delay study (internal).
 
-    t0 = time.perf_counter()
-    out = Path(out_dir).resolve()
-    out.mkdir(parents=True, exist_ok=True)
-    check = o["check"]
-    files = {"config.toml": write_resolved_config(out, cfg)}
-    if ccfg is not None:
-        (out / "check").mkdir(exist_ok=True)
-        files["check/config.toml"] = write_resolved_config(out / "check", ccfg)
-    timings: dict[str, float] = {}
-    common = dict(scheduler=scheduler, n_workers=n_workers, progress=progress)
-    runs_info: list[dict[str, Any]] = []
+    Holds the output folder, the options, where the work runs, the timings and the run records,
+    and the list of grid-fit tasks being planned.
+    """
 
-    def simulate(scale, c, fidelity, sim_seed, sdir, batch):
+    def __init__(self, cfg, out: Path, seed: int, o: dict, common: dict) -> None:
+        from fullsim.mission.io import code_version
+
+        self.cfg, self.out, self.o, self.common = cfg, out, o, common
+        self.timings: dict[str, float] = {}
+        self.runs_info: list[dict[str, Any]] = []
+        self.tasks: list[TaskSpec] = []
+        self.fingerprint = {
+            "study": "uncalibrated-delay",
+            "seed": int(seed),
+            "code_version": code_version().replace(".dirty", ""),
+        }
+
+    def simulate(self, scale, c, fidelity, sim_seed, sdir, batch):
+        """Simulate one seed at σ_u = 0; return its delay file and the file's SHA-256."""
+        from studies.mission import run_mission
+
         t = time.perf_counter()
-        run_dir = out / ("check" if scale == "check" else "") / "sim" / f"{fidelity}-seed{sim_seed}"
+        run_dir = (
+            self.out / ("check" if scale == "check" else "") / "sim" / f"{fidelity}-seed{sim_seed}"
+        )
         s = run_mission(
             _with_uncal(c, "none", 0.0), sim_seed, fidelity, sdir, run_dir, batch=batch,
-            device=o["device"], overwrite=o["overwrite"], **common,
+            device=self.o["device"], overwrite=self.o["overwrite"], **self.common,
         )  # fmt: skip
-        timings[f"{scale}_{fidelity}sim_seed{sim_seed}_s"] = time.perf_counter() - t
+        self.timings[f"{scale}_{fidelity}sim_seed{sim_seed}_s"] = time.perf_counter() - t
         delays = run_dir / "delays.parquet"
-        runs_info.append(
+        self.runs_info.append(
             {
                 "scale": scale,
                 "fidelity": fidelity,
@@ -536,21 +545,16 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
         )
         return delays, sha256_file(delays)
 
-    t = time.perf_counter()
-    sdir, ssum = ensure_schedule(cfg, seed, out / "schedule")
-    timings["schedule_s"] = time.perf_counter() - t
-    seeds = [seed + k for k in range(o["n_seeds"])]
-    tasks: list[TaskSpec] = []
-
-    def add_points(scale, c, fidelity, sim_seed, sdir_, delays, sha, sigmas):
+    def add_points(self, scale, c, fidelity, sim_seed, sdir_, delays, sha, sigmas):
+        """Plan the grid fits of one simulation's σ_u points (σ_u = 0 once, shared by forms)."""
         pts = [("none", 0.0)] if 0.0 in sigmas else []
-        pts += [(f, s) for s in sigmas if s > 0 for f in o["forms"]]
+        pts += [(f, s) for s in sigmas if s > 0 for f in self.o["forms"]]
         for form, s_nm in pts:
             label = _label(scale, fidelity, form, s_nm, sim_seed)
             pc = _with_uncal(c, form, s_nm * 1e-9)
-            tasks.append(
+            self.tasks.append(
                 TaskSpec(
-                    task_id=len(tasks),
+                    task_id=len(self.tasks),
                     kind="uncalibrated.point",
                     params={
                         "label": label,
@@ -563,117 +567,74 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
                         "delays_path": str(delays),
                         "delays_sha256": sha,
                         "schedule_dir": str(sdir_),
-                        "point_dir": str(out / "points" / label),
+                        "point_dir": str(self.out / "points" / label),
                     },
                 )
             )
 
-    for s in seeds:
-        delays, sha = simulate("main", cfg, o["fidelity"], s, sdir, o["batch"])
-        add_points("main", cfg, o["fidelity"], s, sdir, delays, sha, o["sigma_u_nm"])
-    fingerprint = {
-        "study": "uncalibrated-delay",
-        "seed": int(seed),
-        "code_version": code_version().replace(".dirty", ""),
-    }
-
-    def grid_fits(run_dir, desc):
+    def grid_fits(self, run_dir, desc):
+        """Run the planned grid fits in ``run_dir`` (resumable); return (result, rows)."""
         t = time.perf_counter()
         res = run_tasks(
-            run_dir, tasks, point_task, fingerprint=fingerprint, config_text=dump_config(cfg),
-            overwrite=o["overwrite"], desc=desc, **common,
+            run_dir, self.tasks, point_task, fingerprint=self.fingerprint,
+            config_text=dump_config(self.cfg), overwrite=self.o["overwrite"], desc=desc,
+            **self.common,
         )  # fmt: skip
-        timings[f"{desc.replace(' ', '_')}_s"] = time.perf_counter() - t
-        tasks.clear()
+        self.timings[f"{desc.replace(' ', '_')}_s"] = time.perf_counter() - t
+        self.tasks.clear()
         return res, collect(run_dir)
 
+
+def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_label) -> dict:
+    """The study's body: schedule, simulations, grid fits, tables, plot and summary."""
+    t0 = time.perf_counter()
+    out = Path(out_dir).resolve()
+    out.mkdir(parents=True, exist_ok=True)
+    check = o["check"]
+    files = {"config.toml": write_resolved_config(out, cfg)}
+    if ccfg is not None:
+        (out / "check").mkdir(exist_ok=True)
+        files["check/config.toml"] = write_resolved_config(out / "check", ccfg)
+    sw = _Sweep(
+        cfg, out, seed, o, dict(scheduler=scheduler, n_workers=n_workers, progress=progress)
+    )
+    t = time.perf_counter()
+    sdir, ssum = ensure_schedule(cfg, seed, out / "schedule")
+    sw.timings["schedule_s"] = time.perf_counter() - t
+    seeds = [seed + k for k in range(o["n_seeds"])]
+    for s in seeds:
+        delays, sha = sw.simulate("main", cfg, o["fidelity"], s, sdir, o["batch"])
+        sw.add_points("main", cfg, o["fidelity"], s, sdir, delays, sha, o["sigma_u_nm"])
     # The main sweep's grid fits run before the check's simulations, so that an interrupted
     # study has its main result on disk; each part has its own runner directory.
-    sweep, rows = grid_fits(out / "sweep", "grid fits")
-    csum = None
+    sweep, rows = sw.grid_fits(out / "sweep", "grid fits")
+    csum = csweep = None
     if ccfg is not None:
         t = time.perf_counter()
         csdir, csum = ensure_schedule(ccfg, seed, out / "check" / "schedule")
-        timings["check_schedule_s"] = time.perf_counter() - t
+        sw.timings["check_schedule_s"] = time.perf_counter() - t
         for fid, batch in (("full", check["batch"]), ("fast", o["batch"])):
-            delays, sha = simulate("check", ccfg, fid, seed, csdir, batch)
-            add_points("check", ccfg, fid, seed, csdir, delays, sha, [0.0, check["sigma_u_nm"]])
-        csweep, crows = grid_fits(out / "check" / "sweep", "check grid fits")
+            delays, sha = sw.simulate("check", ccfg, fid, seed, csdir, batch)
+            sw.add_points("check", ccfg, fid, seed, csdir, delays, sha, [0.0, check["sigma_u_nm"]])
+        csweep, crows = sw.grid_fits(out / "check" / "sweep", "check grid fits")
         rows = pd.concat([rows, crows], ignore_index=True)
-    # The shared σ_u = 0 fit is listed under each form, so that each form's rows are complete.
-    zero = rows[rows["form"] == "none"]
-    table = pd.concat(
-        [rows[rows["form"] != "none"]] + [zero.assign(form=f) for f in o["forms"]],
-        ignore_index=True,
-    ).sort_values(["scale", "fidelity", "form", "sigma_u_nm", "seed"], kind="stable")
-    table = table.reset_index(drop=True)
-
     agg, err_info = _aggregate(rows)
     main = agg[(agg["scale"] == "main")].reset_index(drop=True)
     fits = _fits(main, o["forms"])
-    joint = fits["joint"]
-    table["model_joint_uas"] = np.where(
-        table["scale"] == "main",
-        catalog_law(1e3 * table["sigma_u_nm"], joint["sigma0_uas"], joint["sigma_k_pm"]),
-        np.nan,
-    )
+    table = _results_table(rows, o["forms"], fits["joint"])
     files.update(
         write_results(out, table, cfg, seed, "study.uncalibrated-delay", fits=json.dumps(fits))
     )
-
-    def point_list(a: pd.DataFrame) -> list[dict[str, Any]]:
-        recs = []
-        for _, r in a.iterrows():
-            forms = o["forms"] if r["form"] == "none" else [r["form"]]
-            for f in forms:
-                rec = {
-                    "form": f,
-                    "sigma_u_nm": r["sigma_u_nm"],
-                    "fidelity": r["fidelity"],
-                    "err_pos_uas": r["err_pos_uas"],
-                    "err_pos_err_uas": r["err_pos_err_uas"],
-                    "err_lon_uas": r["err_lon_uas"],
-                    "err_lat_uas": r["err_lat_uas"],
-                    "err_plx_uas": r["err_plx_uas"],
-                    "actual_over_formal_pos": r["actual_over_formal_pos"],
-                    "uncal_rms_nm": r["uncal_rms_nm"],
-                    "n_seeds": r["n_seeds"],
-                }
-                if f in fits:
-                    rec["model_uas"] = float(
-                        catalog_law(
-                            1e3 * r["sigma_u_nm"], fits[f]["sigma0_uas"], fits[f]["sigma_k_pm"]
-                        )
-                    )
-                recs.append(rec)
-        return sorted(recs, key=lambda d: (d["form"], d["sigma_u_nm"]))
-
-    check_summary: dict[str, Any] = {"enabled": bool(ccfg is not None)}
     chk = agg[agg["scale"] == "check"].reset_index(drop=True)
+    check_summary: dict[str, Any] = {"enabled": bool(ccfg is not None)}
     if ccfg is not None:
-        comp = []
-        fast = chk[chk["fidelity"] == "fast"].set_index(["form", "sigma_u_nm"])
-        for _, r in chk[chk["fidelity"] == "full"].iterrows():
-            f = fast.loc[(r["form"], r["sigma_u_nm"])]
-            se = math.hypot(r["err_pos_err_uas"], f["err_pos_err_uas"])
-            comp.append(
-                {
-                    "form": r["form"],
-                    "sigma_u_nm": r["sigma_u_nm"],
-                    "full_err_pos_uas": r["err_pos_uas"],
-                    "fast_err_pos_uas": f["err_pos_uas"],
-                    "full_over_fast": r["err_pos_uas"] / f["err_pos_uas"],
-                    "difference_over_se": (r["err_pos_uas"] - f["err_pos_uas"]) / se,
-                }
-            )
         check_summary.update(
             scale=_scale_info(ccfg, csum, "full"),
             sigma_u_nm=check["sigma_u_nm"],
-            points=point_list(chk),
-            full_vs_fast=comp,
+            points=_point_list(chk, o["forms"], fits),
+            full_vs_fast=_full_vs_fast(chk),
             sweep={"n_tasks": csweep.n_tasks, "n_skipped": csweep.n_skipped},
         )
-
     plot = plot_uncalibrated(
         out / "uncalibrated_delay.png", main, fits, o["forms"], law=catalog_law,
         check=chk if len(chk) else None,
@@ -684,7 +645,8 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
         ),
     )  # fmt: skip
     files["uncalibrated_delay.png"] = str(plot)
-    timings["total_s"] = time.perf_counter() - t0
+    sw.timings["total_s"] = time.perf_counter() - t0
+    joint = fits["joint"]
     summary = {
         "study": "uncalibrated-delay",
         "seed": seed,
@@ -696,11 +658,11 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
         "sigma_k_err_pm": joint["sigma_k_err_pm"],
         "fits": fits,
         "data_errors": err_info,
-        "points": point_list(main),
+        "points": _point_list(main, o["forms"], fits),
         "scale": _scale_info(cfg, ssum, o["fidelity"]),
         "check": check_summary,
         "options": o,
-        "runs": runs_info,
+        "runs": sw.runs_info,
         "sweep": {
             "n_tasks": sweep.n_tasks,
             "n_skipped": sweep.n_skipped,
@@ -708,8 +670,70 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
             "threads_per_worker": sweep.threads_per_worker,
             "scheduler": scheduler_label,
         },
-        "timings_s": timings,
-        "wall_s": timings["total_s"],
+        "timings_s": sw.timings,
+        "wall_s": sw.timings["total_s"],
         "outputs": files,
     }
     return write_summary(out, summary)
+
+
+def _results_table(rows: pd.DataFrame, forms: list[str], joint: dict) -> pd.DataFrame:
+    """Every grid fit, the shared σ_u = 0 fit listed under each form, with the joint law."""
+    zero = rows[rows["form"] == "none"]
+    table = pd.concat(
+        [rows[rows["form"] != "none"]] + [zero.assign(form=f) for f in forms],
+        ignore_index=True,
+    ).sort_values(["scale", "fidelity", "form", "sigma_u_nm", "seed"], kind="stable")
+    table = table.reset_index(drop=True)
+    table["model_joint_uas"] = np.where(
+        table["scale"] == "main",
+        catalog_law(1e3 * table["sigma_u_nm"], joint["sigma0_uas"], joint["sigma_k_pm"]),
+        np.nan,
+    )
+    return table
+
+
+def _point_list(a: pd.DataFrame, forms: list[str], fits: dict) -> list[dict[str, Any]]:
+    """The aggregated points of one scale for the summary, with each form's fitted law."""
+    recs = []
+    for _, r in a.iterrows():
+        for f in forms if r["form"] == "none" else [r["form"]]:
+            rec = {
+                "form": f,
+                "sigma_u_nm": r["sigma_u_nm"],
+                "fidelity": r["fidelity"],
+                "err_pos_uas": r["err_pos_uas"],
+                "err_pos_err_uas": r["err_pos_err_uas"],
+                "err_lon_uas": r["err_lon_uas"],
+                "err_lat_uas": r["err_lat_uas"],
+                "err_plx_uas": r["err_plx_uas"],
+                "actual_over_formal_pos": r["actual_over_formal_pos"],
+                "uncal_rms_nm": r["uncal_rms_nm"],
+                "n_seeds": r["n_seeds"],
+            }
+            if f in fits:
+                rec["model_uas"] = float(
+                    catalog_law(1e3 * r["sigma_u_nm"], fits[f]["sigma0_uas"], fits[f]["sigma_k_pm"])
+                )
+            recs.append(rec)
+    return sorted(recs, key=lambda d: (d["form"], d["sigma_u_nm"]))
+
+
+def _full_vs_fast(chk: pd.DataFrame) -> list[dict[str, Any]]:
+    """The check's full-simulator points against the surrogate's, per form and σ_u."""
+    comp = []
+    fast = chk[chk["fidelity"] == "fast"].set_index(["form", "sigma_u_nm"])
+    for _, r in chk[chk["fidelity"] == "full"].iterrows():
+        f = fast.loc[(r["form"], r["sigma_u_nm"])]
+        se = math.hypot(r["err_pos_err_uas"], f["err_pos_err_uas"])
+        comp.append(
+            {
+                "form": r["form"],
+                "sigma_u_nm": r["sigma_u_nm"],
+                "full_err_pos_uas": r["err_pos_uas"],
+                "fast_err_pos_uas": f["err_pos_uas"],
+                "full_over_fast": r["err_pos_uas"] / f["err_pos_uas"],
+                "difference_over_se": (r["err_pos_uas"] - f["err_pos_uas"]) / se,
+            }
+        )
+    return comp

@@ -205,25 +205,8 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     if len(ti) == 0:
         raise ValueError("the schedule has no observations: no grid star falls inside any FoR")
 
-    # Guides: extremes of the ŷ_body coordinate among the guide stars inside the FoR.
-    gf, gs = _candidates(fields, u_ref[guide_ids], radius + pad)
-    gti, gsi = _pairs_for_tiles(field_of_tile, gf, guide_ids[gs])
-    ug = position_of_date(p_ap[gsi], t_tile[gti], t_ref)
-    gin = np.sum(ug * bore[gti], axis=-1) >= np.cos(inner)
-    gti, gsi, ug = gti[gin], gsi[gin], ug[gin]
-    n_in = np.bincount(gti, minlength=s.n_tiles)
-    if (n_in < 2).any():
-        bad = int(np.flatnonzero(n_in < 2)[0])
-        raise ValueError(
-            f"tile {bad} has {n_in[bad]} guide star(s) inside its FoR; two are needed "
-            f"(raise sky.n_guide = {cfg.sky.n_guide})"
-        )
-    ycoord = np.sum(ug * yb[gti], axis=-1)
-    order = np.lexsort((ycoord, gti))
-    first = np.searchsorted(gti[order], np.arange(s.n_tiles))
-    last = np.searchsorted(gti[order], np.arange(s.n_tiles), side="right") - 1
-    guide_a = gsi[order][first]
-    guide_b = gsi[order][last]
+    guide_a, guide_b = _guides(cfg, fields, field_of_tile, u_ref, p_ap, guide_ids, t_tile, bore,
+                               yb, t_ref, radius + pad, inner)  # fmt: skip
 
     # Timing inside each tile.
     per_obs = s.slew_s + s.integration_s
@@ -260,28 +243,57 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     )
     ga, gb = guide_a[ti], guide_b[ti]
 
-    def with_positions(params: np.ndarray) -> pd.DataFrame:
-        df = base.copy()
-        us = position_of_date(params[si], t_mid, t_ref)
-        ua = position_of_date(params[ga], t_mid, t_ref)
-        ub = position_of_date(params[gb], t_mid, t_ref)
-        for j, c in enumerate("xyz"):
-            df[f"star_{c}"] = us[:, j]
-        df["offset_az"] = np.sum(us * xb[ti], axis=-1) / np.sin(radius)
-        df["offset_el"] = np.sum(us * yb[ti], axis=-1) / np.sin(radius)
-        df["guide_a_id"] = ga.astype(np.int64)
-        df["guide_b_id"] = gb.astype(np.int64)
-        for j, c in enumerate("xyz"):
-            df[f"guide_a_{c}"] = ua[:, j]
-        for j, c in enumerate("xyz"):
-            df[f"guide_b_{c}"] = ub[:, j]
-        return df
-
-    obs_true = with_positions(p_true)
-    obs_ap = with_positions(p_ap)
+    pos = (si, ga, gb, t_mid, t_ref, xb[ti], yb[ti], radius)
+    obs_true = _with_positions(base, p_true, *pos)
+    obs_ap = _with_positions(base, p_ap, *pos)
     sched = Schedule(truth, apriori, obs_true, obs_ap, fields, t_ref)
     sched.summary = summarize(sched, cfg, time.perf_counter() - t0)
     return sched
+
+
+def _guides(cfg, fields, field_of_tile, u_ref, p_ap, guide_ids, t_tile, bore, yb, t_ref, reach,
+            inner):  # fmt: skip
+    """Each tile's two guides: extremes of the ŷ_body coordinate among those inside its FoR."""
+    s = cfg.schedule
+    gf, gs = _candidates(fields, u_ref[guide_ids], reach)
+    gti, gsi = _pairs_for_tiles(field_of_tile, gf, guide_ids[gs])
+    ug = position_of_date(p_ap[gsi], t_tile[gti], t_ref)
+    gin = np.sum(ug * bore[gti], axis=-1) >= np.cos(inner)
+    gti, gsi, ug = gti[gin], gsi[gin], ug[gin]
+    n_in = np.bincount(gti, minlength=s.n_tiles)
+    if (n_in < 2).any():
+        bad = int(np.flatnonzero(n_in < 2)[0])
+        raise ValueError(
+            f"tile {bad} has {n_in[bad]} guide star(s) inside its FoR; two are needed "
+            f"(raise sky.n_guide = {cfg.sky.n_guide})"
+        )
+    ycoord = np.sum(ug * yb[gti], axis=-1)
+    order = np.lexsort((ycoord, gti))
+    first = np.searchsorted(gti[order], np.arange(s.n_tiles))
+    last = np.searchsorted(gti[order], np.arange(s.n_tiles), side="right") - 1
+    guide_a = gsi[order][first]
+    guide_b = gsi[order][last]
+
+    return guide_a, guide_b
+
+
+def _with_positions(base, params, si, ga, gb, t_mid, t_ref, xb, yb, radius) -> pd.DataFrame:
+    """The observation table with the star and guide directions of date of ``params``."""
+    df = base.copy()
+    us = position_of_date(params[si], t_mid, t_ref)
+    ua = position_of_date(params[ga], t_mid, t_ref)
+    ub = position_of_date(params[gb], t_mid, t_ref)
+    for j, c in enumerate("xyz"):
+        df[f"star_{c}"] = us[:, j]
+    df["offset_az"] = np.sum(us * xb, axis=-1) / np.sin(radius)
+    df["offset_el"] = np.sum(us * yb, axis=-1) / np.sin(radius)
+    df["guide_a_id"] = ga.astype(np.int64)
+    df["guide_b_id"] = gb.astype(np.int64)
+    for j, c in enumerate("xyz"):
+        df[f"guide_a_{c}"] = ua[:, j]
+    for j, c in enumerate("xyz"):
+        df[f"guide_b_{c}"] = ub[:, j]
+    return df
 
 
 def summarize(sched: Schedule, cfg: Config, wall_s: float) -> dict:
