@@ -153,8 +153,10 @@ def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Ten
     """
     g = good.to(torch.float64)
     n = g.sum(-1)
-    # Average the offsets from the first readout: d_reg ~ 1 m, its scatter ~ nm.
-    ref = d_reg_m[:, :1]
+    # Average the offsets from the first good readout: d_reg ~ 1 m, its scatter ~ nm.  (The
+    # first good one, not readout 0: a lost readout may hold anything, NaN included.)
+    first = torch.argmax(good.to(torch.int8), dim=-1, keepdim=True)
+    ref = torch.where(good.any(-1, keepdim=True), d_reg_m.gather(-1, first), 0.0)
     dev = torch.where(good, d_reg_m - ref, 0.0)
     mean_dev = dev.sum(-1) / n
     var = (torch.where(good, dev - mean_dev[:, None], 0.0) ** 2).sum(-1) / (n - 1)

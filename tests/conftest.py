@@ -7,19 +7,14 @@ import json
 import os
 import signal
 import subprocess
-import sys
 import time
-from pathlib import Path
 
 import matplotlib
 import pytest
 
 matplotlib.use("Agg")
 
-ROOT = Path(__file__).resolve().parent.parent
-CONFIGS = ROOT / "configs"
-TESTS_DIR = ROOT / "tests"
-VENV_BIN = Path(sys.executable).parent
+from tests.helpers import CONFIGS, ROOT, TESTS_DIR, VENV_BIN  # noqa: F401
 
 
 def pytest_configure(config):
@@ -46,7 +41,7 @@ def pytest_collection_modifyitems(config, items):
 
 
 @pytest.fixture(scope="session")
-def test_config():
+def config_test_scale():
     """The test-scale configuration (configs/test.toml)."""
     from fullsim.mission.config import load_config
 
@@ -54,11 +49,11 @@ def test_config():
 
 
 @pytest.fixture(scope="session")
-def test_schedule(test_config):
+def schedule_test_scale(config_test_scale):
     """The test-scale schedule, generated once per session."""
     from fullsim.mission.schedule import make_schedule
 
-    return make_schedule(test_config)
+    return make_schedule(config_test_scale)
 
 
 def _stop(proc: subprocess.Popen) -> None:

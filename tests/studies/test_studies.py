@@ -37,8 +37,8 @@ from studies.uncalibrated import (
     fit_catalog_law,
     tile_fit_residuals,
 )
+from tests.helpers import ROOT
 
-ROOT = Path(__file__).resolve().parent.parent
 TEST_STUDY = ROOT / "configs" / "study_uncalibrated_test.toml"
 SIGMA_DIRECT_M = 15e-9
 

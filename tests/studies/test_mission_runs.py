@@ -16,8 +16,7 @@ import pytest
 
 from fullsim.mission.config import dump_config
 from fullsim.mission.schedule import make_schedule, write_schedule
-
-ROOT = Path(__file__).resolve().parent.parent
+from tests.helpers import ROOT
 
 
 def sha(path: Path) -> str:
@@ -25,8 +24,8 @@ def sha(path: Path) -> str:
 
 
 @pytest.fixture(scope="module")
-def small_schedule(tmp_path_factory, test_config):
-    cfg = test_config.with_overrides(schedule={"n_tiles": 120}, fastsim={"step_ms": 100.0})
+def small_schedule(tmp_path_factory, config_test_scale):
+    cfg = config_test_scale.with_overrides(schedule={"n_tiles": 120}, fastsim={"step_ms": 100.0})
     d = tmp_path_factory.mktemp("sched")
     write_schedule(make_schedule(cfg), cfg, d, cfg.run.seed)
     (d / "config.toml").write_text(dump_config(cfg))

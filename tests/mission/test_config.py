@@ -11,8 +11,7 @@ from typer.testing import CliRunner
 
 from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, load_config
 from studies.cli import app
-
-from .conftest import CONFIGS
+from tests.helpers import CONFIGS
 
 BAD = [
     ({"sky": {"grid_mag_min": -1.0}}, ["sky.grid_mag_min", "-1.0", "greater than or equal to 0"]),

@@ -15,8 +15,8 @@ SIGMA = 0.35e-9
 
 
 @pytest.fixture(scope="module")
-def sched(test_schedule):
-    return test_schedule
+def sched(schedule_test_scale):
+    return schedule_test_scale
 
 
 def vec(df, prefix):

@@ -12,9 +12,7 @@ from fastsim.run import simulate_batch_fast
 from fullsim.mission.config import load_config
 from fullsim.mission.schedule import make_schedule
 from fullsim.run import simulate_batch
-
-from .conftest import CONFIGS
-from .test_fullsim import NO_ERRORS
+from tests.helpers import CONFIGS, NO_ERRORS
 
 
 @pytest.fixture(scope="module")

@@ -28,6 +28,7 @@ from gridfit.score import (
 )
 from gridfit.solver import GridFitError, solve
 from gridfit.synthetic import synthetic_delays
+from tests.helpers import CONFIGS
 
 SIGMA_M = 0.35e-9
 
@@ -354,11 +355,10 @@ def test_nominal_scale_noise_free_recovery():
     """The full 27 000-tile mission (configs/nominal.toml): exact delays give the truth back
     to < 1e-3 µas after the frame alignment, within the issue's 2-minute budget."""
     import time
-    from pathlib import Path
 
     from fullsim.mission.config import load_config
 
-    cfg = load_config(Path(__file__).resolve().parent.parent / "configs" / "nominal.toml")
+    cfg = load_config(CONFIGS / "nominal.toml")
     sched = make_schedule(cfg)
     delays, _ = synthetic_delays(
         sched.obs_true, sched.catalog_true, sched.t_ref_s, SIGMA_M, 1, add_noise=False

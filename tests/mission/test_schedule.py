@@ -25,9 +25,9 @@ def test_fibonacci_fields_near_uniform():
     assert 6.0 < nn.mean() < 8.0 and nn.min() > 5.0
 
 
-def test_geometry_invariants(test_schedule, test_config):
-    s = test_config.schedule
-    o = test_schedule.obs_true
+def test_geometry_invariants(schedule_test_scale, config_test_scale):
+    s = config_test_scale.schedule
+    o = schedule_test_scale.obs_true
     bore = vec(o, "boresight")
     radius = np.radians(s.for_radius_deg)
     for prefix in ("star", "guide_a", "guide_b"):
@@ -46,8 +46,8 @@ def test_geometry_invariants(test_schedule, test_config):
     assert o["psi_rad"].min() >= 0 and o["psi_rad"].max() < np.pi
 
 
-def test_positions_of_date_match_catalogs(test_schedule):
-    sched = test_schedule
+def test_positions_of_date_match_catalogs(schedule_test_scale):
+    sched = schedule_test_scale
     for cat, obs in (
         (sched.catalog_true, sched.obs_true),
         (sched.catalog_apriori, sched.obs_apriori),
@@ -68,10 +68,10 @@ def test_positions_of_date_match_catalogs(test_schedule):
     assert sched.obs_true[same].equals(sched.obs_apriori[same])
 
 
-def test_targets_and_guides_by_brute_force(test_schedule, test_config):
+def test_targets_and_guides_by_brute_force(schedule_test_scale, config_test_scale):
     """For sampled tiles, recompute the selection directly from the a-priori catalog."""
-    sched = test_schedule
-    s = test_config.schedule
+    sched = schedule_test_scale
+    s = config_test_scale.schedule
     o = sched.obs_apriori
     cat = sched.catalog_apriori
     p = catalog_params(cat)
@@ -98,22 +98,24 @@ def test_targets_and_guides_by_brute_force(test_schedule, test_config):
         np.testing.assert_allclose(rows["t_end_s"] - rows["t_start_s"], s.integration_s)
 
 
-def test_fields_visited_in_turn_with_spread_position_angles(test_schedule, test_config):
-    o = test_schedule.obs_true.drop_duplicates("tile_id")
-    visits = np.bincount(o["field_id"], minlength=test_config.schedule.n_fields)
+def test_fields_visited_in_turn_with_spread_position_angles(schedule_test_scale, config_test_scale):
+    o = schedule_test_scale.obs_true.drop_duplicates("tile_id")
+    visits = np.bincount(o["field_id"], minlength=config_test_scale.schedule.n_fields)
     assert visits.max() - visits.min() <= 1
     # Every grid star is observed, at many epochs.
-    counts = np.bincount(test_schedule.obs_true["star_id"], minlength=test_config.sky.n_grid)
+    counts = np.bincount(
+        schedule_test_scale.obs_true["star_id"], minlength=config_test_scale.sky.n_grid
+    )
     assert counts.min() >= 20
-    assert test_schedule.summary["n_grid_stars_unobserved"] == 0
+    assert schedule_test_scale.summary["n_grid_stars_unobserved"] == 0
 
 
 def _hashes(d):
     return {n: hashlib.sha256((d / n).read_bytes()).hexdigest() for n in SCHEDULE_FILES}
 
 
-def test_same_seed_byte_identical_other_seed_differs(tmp_path, test_config):
-    cfg = test_config.with_overrides(schedule={"n_tiles": 300}, sky={"n_grid": 300})
+def test_same_seed_byte_identical_other_seed_differs(tmp_path, config_test_scale):
+    cfg = config_test_scale.with_overrides(schedule={"n_tiles": 300}, sky={"n_grid": 300})
     hashes = []
     for k, seed in enumerate((5, 5, 6)):
         d = tmp_path / f"s{k}"
@@ -124,7 +126,7 @@ def test_same_seed_byte_identical_other_seed_differs(tmp_path, test_config):
         assert hashes[0][name] != hashes[2][name]
 
 
-def test_too_few_guides_is_a_clear_error(test_config):
-    cfg = test_config.with_overrides(sky={"n_guide": 2})
+def test_too_few_guides_is_a_clear_error(config_test_scale):
+    cfg = config_test_scale.with_overrides(sky={"n_guide": 2})
     with pytest.raises(ValueError, match="guide star"):
         make_schedule(cfg)

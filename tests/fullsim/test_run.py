@@ -18,21 +18,7 @@ from fullsim.mission.delayfile import FLAG_LOCK_LOSS
 from fullsim.mission.schedule import make_schedule
 from fullsim.mission.sky import ARCSEC_RAD
 from fullsim.run import simulate_batch
-
-from .conftest import CONFIGS
-
-NO_ERRORS = {
-    "gauge_white_m": 0.0,
-    "gauge_walk_m": 0.0,
-    "delay_line_white_m": 0.0,
-    "delay_line_walk_m": 0.0,
-    "delay_line_zero_sigma_m": 0.0,
-    "roll": False,
-    "catalog": False,
-    "photon": False,
-    "readout": False,
-    "as_built": False,
-}
+from tests.helpers import CONFIGS, NO_ERRORS
 
 
 @pytest.fixture(scope="module")

@@ -25,7 +25,7 @@ import pandas as pd
 import psutil
 import pytest
 
-TESTS_DIR = Path(__file__).resolve().parent
+TESTS_DIR = Path(__file__).resolve().parents[1]
 REPO_DIR = TESTS_DIR.parent
 # The task functions live in a module of their own so that worker processes import it by name.
 if str(TESTS_DIR) not in sys.path:

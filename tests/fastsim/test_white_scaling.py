@@ -1,0 +1,137 @@
+"""The surrogate's white metrology errors scale as 1/√(τ / 1 ms) (model.md, Surrogate; SPEC 12).
+
+Reference: the configuration's σ (errors.gauge_white_m, errors.delay_line_white_m,
+spacecraft.roll_sigma_arcsec) divided by √τ.  Checked (1) on :func:`fullsim.whpert.metrology`
+itself with independent standard normals, and (2) on the real surrogate loop: the metrology
+of :func:`fastsim.run.simulate_batch_fast` is wrapped so that every call's measured minus
+true values (less the walks and fixed offsets) are recorded, with the surrogate's own normals.
+
+Tolerance: the sample standard deviation of n normals (known zero mean) has relative standard
+error 1/√(2n); each check allows 5 of those (two-sided false alarm 6e-7 per check).  The
+scales compared differ by factors √10 ≈ 3.2, far outside every band.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+import fastsim.run
+from fastsim.law import WhiteLightLaw
+from fastsim.run import simulate_batch_fast
+from fullsim.batch import prepare_batch
+from fullsim.mission.sky import ARCSEC_RAD
+from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, metrology
+
+N_SIGMA = 5.0
+SEED = 3
+N_ROWS = 12
+
+
+def _check_sd(x, sd: float, what) -> None:
+    x = np.asarray(x).ravel()
+    ratio = math.sqrt(np.mean(x * x)) / sd
+    tol = N_SIGMA / math.sqrt(2 * x.size)
+    assert abs(ratio - 1.0) < tol, (what, ratio, tol, x.size)
+
+
+def _sigmas(cfg) -> dict[str, float]:
+    e = cfg.errors
+    return {
+        "gauge": e.gauge_white_m,
+        "line": e.delay_line_white_m,
+        "roll": cfg.spacecraft.roll_sigma_arcsec * ARCSEC_RAD,
+    }
+
+
+@pytest.fixture(scope="module")
+def batch(config_test_scale, schedule_test_scale):
+    rt = schedule_test_scale.obs_true.iloc[:N_ROWS].reset_index(drop=True)
+    ra = schedule_test_scale.obs_apriori.iloc[:N_ROWS].reset_index(drop=True)
+    ids = np.stack([rt.guide_a_id, rt.guide_b_id], 1)
+    gm = schedule_test_scale.catalog_true["mag"].to_numpy()[ids]
+    return config_test_scale, rt, ra, gm
+
+
+def _setup(cfg, rt, ra, tau):
+    return prepare_batch(cfg, SEED, rt, ra, step_ms=float(tau), n_sub=1, noise_prefix="fast")
+
+
+@pytest.mark.parametrize("tau", [1, 10, 100])
+def test_metrology_white_error_scales(batch, tau):
+    """metrology(..., white_scale = 1/√τ) over 300 draws of 12 rows: sd σ/√τ for the 38
+    gauges (137 k samples, ±1 %), 3 delay lines (±3.4 %) and the roll (±5.9 %); τ = 1 uses
+    the default white_scale."""
+    cfg, rt, ra, _ = batch
+    su = _setup(cfg, rt, ra, tau)
+    B = su.B
+    rng = np.random.default_rng(100 + tau)
+    zeros = torch.zeros(B, dtype=torch.float64)
+    gauge = torch.zeros(B, N_GAUGE, dtype=torch.float64)
+    line = torch.zeros(B, N_LINES, dtype=torch.float64)
+    walk = torch.zeros(B, N_WALK, dtype=torch.float64)
+    kw = {} if tau == 1 else {"white_scale": 1.0 / math.sqrt(tau)}
+    out = {"gauge": [], "line": [], "roll": []}
+    for _ in range(300):
+        zg, zl, zr = (torch.from_numpy(rng.standard_normal(s)) for s in ((B, 38), (B, 3), B))
+        g, ln, r = metrology(su, gauge, line, zeros, walk, zg, zl, zr, **kw)
+        out["gauge"].append(g.numpy())
+        out["line"].append((ln - su.line_offset).numpy())
+        out["roll"].append(r.numpy())
+    for name, sd in _sigmas(cfg).items():
+        _check_sd(np.stack(out[name]), sd / math.sqrt(tau), (name, tau))
+
+
+def test_metrology_walks_and_fixed_errors_not_scaled(batch):
+    """With zero normals the measured values are true + walk (+ the delay-line zero points)
+    exactly, whatever white_scale; with errors.roll off the roll is exact despite z."""
+    cfg, rt, ra, _ = batch
+    su = _setup(cfg, rt, ra, 100)
+    B = su.B
+    rng = np.random.default_rng(7)
+    gauge = torch.from_numpy(rng.uniform(1.0, 10.0, (B, N_GAUGE)))
+    line = torch.from_numpy(rng.uniform(-5.0, 5.0, (B, N_LINES)))
+    roll = torch.from_numpy(rng.normal(0.0, 1e-6, B))
+    walk = torch.from_numpy(rng.normal(0.0, 1e-9, (B, N_WALK)))
+    z0 = [torch.zeros(B, N_GAUGE), torch.zeros(B, N_LINES), torch.zeros(B)]
+    z0 = [z.to(torch.float64) for z in z0]
+    assert float(su.line_offset.abs().min()) > 0.0  # the zero points are on in this config
+    g, ln, r = metrology(su, gauge, line, roll, walk, *z0, white_scale=0.1)
+    np.testing.assert_allclose(g, gauge + walk[:, :N_GAUGE], rtol=0, atol=1e-15)
+    np.testing.assert_allclose(ln, line + su.line_offset + walk[:, N_GAUGE:], rtol=0, atol=1e-15)
+    assert torch.equal(r, roll)
+    su_off = _setup(cfg.with_overrides(errors={"roll": False}), rt, ra, 100)
+    _, _, r = metrology(su_off, gauge, line, roll, walk, *z0[:2], torch.ones(B), white_scale=0.1)
+    assert torch.equal(r, roll)
+
+
+# (τ ms, integration s, steps = lead-in ⌈50 ms / τ⌉ + integration / τ)
+@pytest.mark.parametrize(("tau", "integration_s", "n_steps"), [(10, 1.0, 105), (100, 4.0, 41)])
+def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integration_s, n_steps):
+    """simulate_batch_fast at τ: every metrology call gets white_scale = 1/√τ and the white
+    errors it produces from the surrogate's own normals have sd σ/√τ (12 rows × 105 or 41
+    steps: gauges ±1.6 % / ±2.6 %, delay lines ±5.8 % / ±9.2 %, roll ±10 % / ±16 %)."""
+    cfg, rt, ra, gm = batch
+    cfg = cfg.with_overrides(fastsim={"step_ms": tau}, schedule={"integration_s": integration_s})
+    real = fastsim.run.metrology
+    seen = {"scale": [], "gauge": [], "line": [], "roll": []}
+
+    def spy(setup, gauge_true, line_m, roll_true, walk_m, z_gauge, z_line, z_roll, **kw):
+        g, ln, r = real(setup, gauge_true, line_m, roll_true, walk_m, z_gauge, z_line, z_roll,
+                        **kw)  # fmt: skip
+        seen["scale"].append(kw.get("white_scale", 1.0))
+        seen["gauge"].append((g - gauge_true - walk_m[:, :N_GAUGE]).numpy())
+        off = setup.line_offset + walk_m[:, N_GAUGE:]
+        seen["line"].append((ln - line_m - off).numpy())
+        seen["roll"].append((r - roll_true).numpy())
+        return g, ln, r
+
+    monkeypatch.setattr(fastsim.run, "metrology", spy)
+    res = simulate_batch_fast(cfg, SEED, rt, ra, gm, law=WhiteLightLaw(0.0, 5.0, 0.5))
+    assert len(seen["scale"]) == n_steps == res.obs_ms // N_ROWS
+    np.testing.assert_allclose(seen["scale"], 1.0 / math.sqrt(tau), rtol=1e-15)
+    for name, sd in _sigmas(cfg).items():
+        _check_sd(np.stack(seen[name]), sd / math.sqrt(tau), (name, tau))
