@@ -1,4 +1,4 @@
-"""Benchmark of the grid solution (SPEC 13) on a schedule with synthetic delays.
+"""Benchmark of the grid solution (model §13) on a schedule with synthetic delays.
 
 Measures, each in a fresh process so that peak memory is the solver's own:
 

@@ -1,10 +1,10 @@
-"""Calibration of the surrogate's white-light error law from the full simulator (SPEC 14).
+"""Calibration of the surrogate's white-light error law from the full simulator (model §14).
 
 In: a configuration, a seed, the magnitudes and the number of observations per magnitude.
 Out: the calibration file (JSON) with A, B, C of σ_wl(m, τ) = A·10^((m − 7)/B)·(τ/1 ms)^(−C)
 and their uncertainties, the fit's residuals, the data behind it and the provenance; and a plot.
 
-Procedure (SPEC 14; choices in docs/model.md):
+Procedure (model §14; choices in docs/model.md):
 
 1. The full simulator runs with every error but the white-light process switched off: perfect
    metrology (no white errors, no walks, no zero points, no field-dependent error), perfect
@@ -60,7 +60,7 @@ _MIN_BLOCK_MS = 1000  # the ladder reaches at least 1 s
 
 
 def calibration_config(cfg: Config) -> Config:
-    """``cfg`` with every error but the white-light process switched off (SPEC 14)."""
+    """``cfg`` with every error but the white-light process switched off (model §14)."""
     return cfg.with_overrides(
         errors={
             "gauge_white_m": 0.0,
@@ -263,7 +263,7 @@ def run_calibration(
     out_path : path
         Calibration file to write (JSON).
     magnitudes : sequence of float
-        Science magnitudes (at least 7 to 12 per SPEC 14).
+        Science magnitudes (at least 7 to 12 per model §14).
     n_per_mag : int
         Observations per magnitude.
     batch : int

@@ -1,4 +1,4 @@
-"""The surrogate's white-light error law and its calibration file (SPEC 12, 14).
+"""The surrogate's white-light error law and its calibration file (model §12, 14).
 
 In: a calibration file written by ``simsim calibrate`` (JSON).  Out: a validated
 :class:`WhiteLightLaw` with σ_wl(m, τ) = A · 10^((m − 7)/B) · (τ / 1 ms)^(−C) nanometres.
@@ -43,7 +43,7 @@ def _num(v) -> bool:
 
 @dataclass(frozen=True)
 class WhiteLightLaw:
-    """σ_wl(m, τ) = A · 10^((m − 7)/B) · (τ / 1 ms)^(−C), nanometres (SPEC 14)."""
+    """σ_wl(m, τ) = A · 10^((m − 7)/B) · (τ / 1 ms)^(−C), nanometres (model §14)."""
 
     A_nm: float
     B: float

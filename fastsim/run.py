@@ -1,4 +1,4 @@
-"""The surrogate's driver (SimSIMsim, SPEC 12): the same GEN and DP at a step τ, with one PERT.
+"""The surrogate's driver (SimSIMsim, model §12): the same GEN and DP at a step τ, with one PERT.
 
 In: as :func:`fullsim.run.simulate_batch` (configuration, seed, true and a-priori schedule
 rows, guide magnitudes) plus the white-light law (:mod:`fastsim.law`).  Out: the same
@@ -54,6 +54,7 @@ def simulate_batch_fast(
     device: str | torch.device = "cpu",
     all_tile_starts_s: np.ndarray | None = None,
     law: WhiteLightLaw | None = None,
+    field_error=None,
 ) -> BatchResult:
     """Run a batch of observations through the surrogate at step τ = ``fastsim.step_ms``.
 
@@ -64,6 +65,9 @@ def simulate_batch_fast(
     law : WhiteLightLaw, optional
         The white-light law; default: loaded from ``fastsim.calibration_file`` or the shipped
         calibration.
+    field_error : callable, optional
+        A user-defined field-dependent science delay-line error ``f(offset_az, offset_el) ->
+        metres`` (see :func:`fullsim.batch.prepare_batch`).
 
     Returns
     -------
@@ -77,7 +81,7 @@ def simulate_batch_fast(
     cfg_run = cfg.with_overrides(instrument={"lead_in_ms": lead * tau})
     su = prepare_batch(
         cfg_run, seed, rows_true, rows_apriori, device, all_tile_starts_s,
-        step_ms=float(tau), n_sub=1, noise_prefix="fast",
+        step_ms=float(tau), n_sub=1, noise_prefix="fast", field_error=field_error,
     )  # fmt: skip
     dev, B = su.device, su.B
     n_steps = lead + integ

@@ -14,6 +14,7 @@ other.
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -124,6 +125,7 @@ def prepare_batch(
     step_ms: float = 1.0,
     n_sub: int | None = None,
     noise_prefix: str = "white",
+    field_error: Callable[[np.ndarray, np.ndarray], np.ndarray] | None = None,
 ) -> BatchSetup:
     """Static truth, processing inputs and fixed errors of a batch (shared by both fidelities).
 
@@ -145,6 +147,11 @@ def prepare_batch(
         Sub-steps per step (default ``instrument.substeps``).
     noise_prefix : str
         Prefix of the per-observation noise streams (each fidelity has its own).
+    field_error : callable, optional
+        A user-defined field-dependent calibration error of the science delay line:
+        ``field_error(offset_az, offset_el) -> metres`` of the normalised body-frame offsets
+        (arrays ``[B]``, |offset| ≤ 1 inside the FoR).  Added to the configured uncalibrated
+        error (model §15.1), like it fixed for the observation.
     """
     dev = torch.device(device)
     e, ins, sc = cfg.errors, cfg.instrument, cfg.spacecraft
@@ -185,6 +192,8 @@ def prepare_batch(
     )
     line_offset = zero[None, :].expand(B, 3).clone()
     line_offset[:, 0] += uncal
+    if field_error is not None:
+        line_offset[:, 0] += T(_user_field_error(field_error, rows_true))
     w_start, w_end = walk_anchors(
         seed,
         rows_true["tile_id"].to_numpy(),
@@ -222,6 +231,19 @@ def prepare_batch(
         integ_ms=integ_ms,
         closure_limit=max(_CLOSURE_FLAG_FACTOR * closure_expected, 1e-9),
     )
+
+
+def _user_field_error(field_error, rows_true: pd.DataFrame) -> np.ndarray:
+    """A user's field error at the batch's offsets, checked: finite metres, one per row."""
+    az = rows_true["offset_az"].to_numpy(np.float64)
+    el = rows_true["offset_el"].to_numpy(np.float64)
+    v = np.asarray(field_error(az, el), dtype=np.float64)
+    if v.shape != az.shape or not np.isfinite(v).all():
+        raise ValueError(
+            f"field_error must return {len(az)} finite values (metres), one per observation; "
+            f"got shape {v.shape}"
+        )
+    return v
 
 
 def _gen_static(cfg, seed, rows_true, s_true_body, geometry, step_ms, n_sub, T) -> GenStatic:
@@ -271,7 +293,7 @@ def delay_table(
     guide_lost: Tensor,
     closure_max_m: Tensor,
 ) -> pd.DataFrame:
-    """The SPEC 11 rows of a batch from its per-readout regularised delays.
+    """The model §11 rows of a batch from its per-readout regularised delays.
 
     Parameters
     ----------

@@ -1,13 +1,13 @@
-"""Step 5, DP (SPEC 6, 10): feed-forward predictor, delay-line emulation and regularisation.
+"""Step 5, DP (model §6, 10): feed-forward predictor, delay-line emulation and regularisation.
 
 The structure, baseline and attitude kernels of DP steps 1-4 are in :mod:`fullsim.structure`;
 this module holds what runs around them each step (both fidelities use it unchanged):
 
-- :class:`Predictor` — the linear window predictor of SPEC 6 for any number of channels: every
+- :class:`Predictor` — the linear window predictor of model §6 for any number of channels: every
   W ms the means of the last two complete windows (centres t₁ < t₂) are extrapolated linearly
   for the next W ms; before two windows exist the latest value is held.
 - :class:`DelayLines` — the delay-line setting d_line = d_pred − d_bias with the fringe
-  acquisition of SPEC 6 (placed at the true delay plus N(0, 25 nm) in the first millisecond of
+  acquisition of model §6 (placed at the true delay plus N(0, 25 nm) in the first millisecond of
   the lock; d_bias fixed at the first fed-forward millisecond).
 - :func:`regularised_delay` — d_reg = ⟨d_line,meas⟩ + δd + B_reg·S_cat − ⟨d_expected⟩.
 - :func:`average_readouts` — the reported delay and its formal error over the good readouts.
@@ -38,7 +38,7 @@ _SIGMA_GUIDE_M = 5e-9
 
 
 class Predictor:
-    """Linear two-window predictor (SPEC 6), batched over observations and channels.
+    """Linear two-window predictor (model §6), batched over observations and channels.
 
     Parameters
     ----------
@@ -88,7 +88,7 @@ class Predictor:
 
 
 class DelayLines:
-    """Delay-line settings with fringe acquisition (SPEC 6) for ``C`` interferometers.
+    """Delay-line settings with fringe acquisition (model §6) for ``C`` interferometers.
 
     Call :meth:`acquire` in the first millisecond of the lock, then :meth:`set` with the
     predictor's value in every later millisecond; the first call of :meth:`set` fixes d_bias.
@@ -116,7 +116,7 @@ class DelayLines:
 def regularised_delay(
     mean_line_minus_expected_m: Tensor, delta_wl_m: Tensor, breg_dot_scat_m: Tensor
 ) -> Tensor:
-    """d_reg = ⟨d_line,meas⟩ + δd_white_light + B_reg·S_catalog − ⟨d_expected⟩ (SPEC 10).
+    """d_reg = ⟨d_line,meas⟩ + δd_white_light + B_reg·S_catalog − ⟨d_expected⟩ (model §10).
 
     The caller accumulates ⟨d_line,meas − d_expected⟩ millisecond by millisecond: the two
     large terms (~1 m) are differenced before they are summed, so the result keeps picometre
@@ -136,7 +136,7 @@ def regularised_delay(
 
 
 def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Tensor]:
-    """Reported delay, formal error and count over the good readouts (SPEC 10).
+    """Reported delay, formal error and count over the good readouts (model §10).
 
     Parameters
     ----------
@@ -166,7 +166,7 @@ def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Ten
 
 
 class Processing:
-    """DP steps 1–4 (SPEC 10) with their state: structure, baselines, attitude, d_expected.
+    """DP steps 1–4 (model §10) with their state: structure, baselines, attitude, d_expected.
 
     Parameters
     ----------

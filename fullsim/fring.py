@@ -1,11 +1,11 @@
-"""Step 4, FRING (SPEC 9): fringe estimation from the counts of one readout.
+"""Step 4, FRING (model §9): fringe estimation from the counts of one readout.
 
 In: the (noisy, possibly co-added) counts of every spectral bin and PZT cell,
 ``Tensor[B, n_bins, n_cells]``, and the readout-noise variance of the readout.  Out: per bin the
 fringe phase and visibility, the residual delay δd by the phase-delay method, its formal error,
-and a lock-loss flag from the fringe data alone (SPEC 6), as a :class:`FringeEstimate`.
+and a lock-loss flag from the fringe data alone (model §6), as a :class:`FringeEstimate`.
 
-Estimator (SPEC 9).  Per bin i, the unweighted linear least-squares fit of
+Estimator (model §9).  Per bin i, the unweighted linear least-squares fit of
 F_j = a + b cos(k x̄_j) + c sin(k x̄_j) over the cells, k = 2π/λ_i, the linear form of
 F₀ [1 + V s cos(k x̄ + φ)] (s = sinc(π Δx / λ), the cell-integration contrast):
 a = F₀, b = F₀ V s cos φ, c = −F₀ V s sin φ, hence φ = atan2(−c, b) and V s = √(b² + c²)/a.
@@ -13,15 +13,15 @@ The design matrix is fixed, so its 3 × n_cells pseudo-inverse per bin is comput
 pseudo-inverses of all bins and the covariance maps of the bias corrections form one
 block-diagonal matrix applied with a single matmul.  Phase delay δd = Σ_i k_i φ_i / Σ_i k_i².
 
-Choices where SPEC leaves room (also in docs/model.md):
+Choices where the model leaves room (also in docs/model.md):
 
 - The reported visibility is divided by the cell sinc, so that it estimates the true V (the
-  quantity configured per bin and compared in SPEC 15.2) rather than the contrast V s.
-- Low-light bias corrections (SPEC 9; derivation in docs/fringe_bias.md) are the second-order
+  quantity configured per bin and compared in model §15.2) rather than the contrast V s.
+- Low-light bias corrections (model §9; derivation in docs/fringe_bias.md) are the second-order
   delta-method terms ½ tr(H Σ) of φ and of V s, with Σ the covariance of (a, b, c) from the
   linear fit under cell variance μ_j + n_reads σ_r², both evaluated at the estimated
   parameters (μ̂_j the fitted counts).  They are valid while the fringe signal-to-noise ratio
-  ρ = 1/σ_φ is large (≥ 5 or so); at the SPEC photon levels (>= 30 counts per cell per
+  ρ = 1/σ_φ is large (≥ 5 or so); at the model's photon levels (>= 30 counts per cell per
   readout, one read) σ_φ ≈ 0.10-0.11 rad, ρ ≈ 9-10.
 - Lock loss is a χ² test of the consistency of the per-bin phases with one common delay:
   χ² = Σ_i w_i (φ_i − k_i d_w)², w_i = 1/σ²_φi (σ_φi propagated from Σ), d_w the weighted
@@ -197,7 +197,7 @@ def estimate_fringes(
     lock_chi2_threshold: float = LOCK_CHI2_THRESHOLD,
     phase_sigma_floor_rad: float = PHASE_SIGMA_FLOOR_RAD,
 ) -> FringeEstimate:
-    """Fit the fringes of a batch of readouts and form the phase delay (SPEC 9).
+    """Fit the fringes of a batch of readouts and form the phase delay (model §9).
 
     Parameters
     ----------

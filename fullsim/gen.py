@@ -1,4 +1,4 @@
-"""Step 1, GEN (SPEC 4-5): truth of a vibrating, rocking spacecraft at every PZT sub-step.
+"""Step 1, GEN (model §4-5): truth of a vibrating, rocking spacecraft at every PZT sub-step.
 
 In: the static truth of a batch of observations (:class:`GenStatic`: scheduled attitude, true
 star directions in the scheduled body frame, as-built structure, vibration frequencies and

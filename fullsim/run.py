@@ -162,6 +162,7 @@ def simulate_batch(
     predictor_factory=None,
     record_errors: bool = False,
     observers: Sequence[LoopObserver] = (),
+    field_error=None,
 ) -> BatchResult:
     """Run a batch of observations through the 1 kHz loop.
 
@@ -185,7 +186,7 @@ def simulate_batch(
         Test hook: ``f(batch, channels, window_ms, device)`` returning a predictor in place of
         :class:`fullsim.dp.Predictor` (e.g. a deliberately broken one).
     record_errors : bool
-        Keep, for the white-light calibration (SPEC 14), the error against truth of the
+        Keep, for the white-light calibration (model §14), the error against truth of the
         measured guide delays at every integration millisecond (``extra["guide_err_m"]``,
         ``[B, integ_ms, 2]``) and of the measured science delay at every readout
         (``extra["sci_err_m"]``, ``[B, R]``) with ``extra["n_coadd"]`` and ``extra["n_ro"]``
@@ -193,12 +194,17 @@ def simulate_batch(
     observers : sequence of LoopObserver
         Further observers of the loop (:mod:`fullsim.observers`); ``diagnostics`` and
         ``record_errors`` add the packaged ones.
+    field_error : callable, optional
+        A user-defined field-dependent science delay-line error ``f(offset_az, offset_el) ->
+        metres`` (see :func:`fullsim.batch.prepare_batch`).
 
     Returns
     -------
     BatchResult
     """
-    su = prepare_batch(cfg, seed, rows_true, rows_apriori, device, all_tile_starts_s)
+    su = prepare_batch(
+        cfg, seed, rows_true, rows_apriori, device, all_tile_starts_s, field_error=field_error
+    )
     loop = _constants(cfg, su, guide_mag)
     obs = list(observers)
     if diagnostics:

@@ -1,4 +1,4 @@
-"""DP steps 1-3 (SPEC 10): structure from the gauges, body-frame baselines, attitude.
+"""DP steps 1-3 (model §10): structure from the gauges, body-frame baselines, attitude.
 
 Runs every simulated millisecond, batched over observations (batch dimension first).
 In: the 38 measured gauge lengths [B, 38] (m); the a-priori guide and science directions in the
@@ -8,7 +8,7 @@ Out: estimated fiducial positions [B, 12, 3] (m) with the closure diagnostic [B]
 science, guide A and guide B baselines [B, 3, 3] (m, body frame); the attitude angles [B, 3]
 (rad) and rotation relative to the scheduled attitude; the expected science delay [B] (m).
 
-Choices (where SPEC 10 leaves room):
+Choices (where model §10 leaves room):
 
 - Frame: the six coordinates ``Geometry.frame_fixed`` (K1 x, y, z; K2 y, z; K3 z for
   ``sim_classic``) are held at their design values, which removes the six rigid-body motions
@@ -89,7 +89,7 @@ class StructureState(NamedTuple):
 
 
 class StructureSolver:
-    """Gauss-Newton estimate of the fiducial positions from the gauge lengths (SPEC 10.1).
+    """Gauss-Newton estimate of the fiducial positions from the gauge lengths (model §10.1).
 
     Parameters
     ----------
@@ -207,7 +207,7 @@ class StructureSolver:
 
 
 def baselines(positions_m: Tensor, geometry: Geometry = SIM_CLASSIC) -> Tensor:
-    """Body-frame baselines (science, guide A, guide B) from fiducial positions (SPEC 10.2).
+    """Body-frame baselines (science, guide A, guide B) from fiducial positions (model §10.2).
 
     Parameters
     ----------
@@ -441,7 +441,7 @@ def solve_attitude(
 
 
 def expected_delay(rotation: Tensor, baseline_m: Tensor, s_body: Tensor) -> Tensor:
-    """Expected delay (R B)·S = B·(R_smallᵀ s) for a star (SPEC 10.4).
+    """Expected delay (R B)·S = B·(R_smallᵀ s) for a star (model §10.4).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""Step 2, WHITE (SPEC 7), and the photon/readout part of step 3, WHPERT (SPEC 8).
+"""Step 2, WHITE (model §7), and the photon/readout part of step 3, WHPERT (model §8).
 
 In: the residual delay δ = d_geometric − d_line of each observation at the midpoint of every
 PZT sub-step (``Tensor[B, n_cells]``, metres), the star's counts per bin per cell per
@@ -6,7 +6,7 @@ millisecond F₀ and the per-bin visibility.  Out: the expected counts of every 
 PZT cell (``Tensor[B, n_bins, n_cells]``), and their noisy version (Poisson photons, then
 Gaussian readout noise) drawn from caller-supplied standard normals.
 
-Model (SPEC 7)::
+Model (model §7)::
 
     F_ij = F₀ [1 + V_i sinc(π Δx / λ_i) cos(2π (x̄_j + δ_j) / λ_i)],   sinc(u) = sin(u) / u
 
@@ -14,12 +14,12 @@ with λ_i the centre of spectral bin i, x̄_j the centre of PZT cell j and Δx i
 sinc is the mean of the fringe over the cell's PZT travel: the PZT moves uniformly through the
 cell while δ_j is held at the sub-step midpoint value.
 
-Choices where SPEC leaves room (also in docs/model.md):
+Choices where the model leaves room (also in docs/model.md):
 
 - Co-adding.  A science readout co-adds N_co ramps.  The caller sums the expected counts of the
   N_co ramps (each with its own δ_j) and draws the noise once on the sum; the Poisson draw of a
   sum of independent Poisson counts is the Poisson draw of the summed mean, so this is exact.
-- Readout noise of a co-added readout.  SPEC 8 gives N(0, 3 counts) "per cell per readout" and
+- Readout noise of a co-added readout.  model §8 gives N(0, 3 counts) "per cell per readout" and
   a science readout cadence of N_co ms chosen so that a cell holds >= 30 counts, which only makes
   sense if the charge of the N_co ramps is accumulated on the chip (synchronously with the PZT)
   and read once: variance σ_r² per cell per readout, ``n_reads = 1``.  Digital co-adding of
@@ -72,7 +72,7 @@ _SQRT_HALF = math.sqrt(0.5)
 
 
 def bin_wavelengths_m(band_min_m: float, band_max_m: float, n_bins: int) -> np.ndarray:
-    """Effective wavelengths of the spectral bins: the bin centres (SPEC 7).
+    """Effective wavelengths of the spectral bins: the bin centres (model §7).
 
     Parameters
     ----------
@@ -91,7 +91,7 @@ def bin_wavelengths_m(band_min_m: float, band_max_m: float, n_bins: int) -> np.n
 
 
 def pzt_cells_m(ramp_m: float = 820e-9, n_cells: int = 8) -> tuple[np.ndarray, float]:
-    """Centres and width of the PZT cells of one ramp (SPEC 7).
+    """Centres and width of the PZT cells of one ramp (model §7).
 
     The ramp runs from −ramp/2 to +ramp/2 about d_line; cell j covers
     [−ramp/2 + j Δx, −ramp/2 + (j + 1) Δx] during sub-step j, Δx = ramp / n_cells.
@@ -137,7 +137,7 @@ def cell_sinc(wavelengths_m: np.ndarray | Tensor, cell_width_m: float) -> np.nda
 def counts_per_cell(
     mag: float | np.ndarray | Tensor, counts_mag7: float = 30.0
 ) -> float | np.ndarray | Tensor:
-    """Mean counts per spectral bin per PZT cell per millisecond, F₀ (SPEC 7).
+    """Mean counts per spectral bin per PZT cell per millisecond, F₀ (model §7).
 
     F₀ = counts_mag7 × 10^(−0.4 (m − 7)); 30 at 7th magnitude (960 counts per ms over 32 cells).
 
@@ -154,7 +154,7 @@ def counts_per_cell(
 def coadd_count(
     F0: float | np.ndarray | Tensor, min_counts: float = 30.0
 ) -> int | np.ndarray | Tensor:
-    """Ramps co-added per science readout, N_co = ceil(min_counts / F₀) (SPEC 8).
+    """Ramps co-added per science readout, N_co = ceil(min_counts / F₀) (model §8).
 
     Parameters
     ----------
@@ -188,7 +188,7 @@ def expected_counts(
     cell_centres_m: Tensor | np.ndarray,
     cell_width_m: float,
 ) -> Tensor:
-    """Expected counts of every bin and cell of one ramp (SPEC 7).
+    """Expected counts of every bin and cell of one ramp (model §7).
 
     Parameters
     ----------
@@ -321,7 +321,7 @@ def noisy_counts(
     photon: bool = True,
     readout: bool = True,
 ) -> Tensor:
-    """Photon and readout noise of one readout (SPEC 8, WHPERT's detector part).
+    """Photon and readout noise of one readout (model §8, WHPERT's detector part).
 
     Parameters
     ----------

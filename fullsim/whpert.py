@@ -1,5 +1,5 @@
-"""Step 3, WHPERT's random inputs (SPEC 8): keyed per-observation streams, random walks, fixed
-errors and the field-dependent delay-line calibration error (SPEC 15.1).
+"""Step 3, WHPERT's random inputs (model §8): keyed per-observation streams, random walks, fixed
+errors and the field-dependent delay-line calibration error (model §15.1).
 
 In: the run seed, the configuration's error section, the observations of a batch (ids, tiles,
 times, field offsets).  Out: blocks of standard normals per observation and millisecond
@@ -281,7 +281,7 @@ class RandomField:
 def uncalibrated_error_m(
     cfg, seed: int, offset_az: np.ndarray, offset_el: np.ndarray
 ) -> np.ndarray:
-    """Field-dependent science delay-line calibration error per observation (SPEC 15.1), metres.
+    """Field-dependent science delay-line calibration error per observation (model §15.1), metres.
 
     cubic: σ_u (δφ_az³ + δθ_el³); random: σ_u g(δφ_az, δθ_el); none: 0.  The offsets are the
     normalised body-frame offsets of the schedule (``offset_az``, ``offset_el``).
@@ -312,7 +312,7 @@ def metrology(
     z_roll: Tensor,
     white_scale: float = 1.0,
 ) -> tuple[Tensor, Tensor, Tensor]:
-    """WHPERT's metrology errors (SPEC 8): measured gauges, delay-line lengths and roll.
+    """WHPERT's metrology errors (model §8): measured gauges, delay-line lengths and roll.
 
     Parameters
     ----------
@@ -329,7 +329,7 @@ def metrology(
     z_gauge, z_line, z_roll : Tensor
         Standard normals ``[B, 38]``, ``[B, 3]``, ``[B]``.
     white_scale : float
-        Factor on every white error: 1 at 1 ms, 1/√(τ / 1 ms) in the surrogate (SPEC 12).
+        Factor on every white error: 1 at 1 ms, 1/√(τ / 1 ms) in the surrogate (model §12).
 
     Returns
     -------

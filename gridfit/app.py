@@ -1,7 +1,7 @@
-"""Grid solution (SPEC 13), the ``simsim gridfit`` driver: delays in, scored catalog out.
+"""Grid solution (model §13), the ``simsim gridfit`` driver: delays in, scored catalog out.
 
 In: a schedule directory written by ``simsim schedule`` (catalogs, schedules, ``config.toml``)
-and either a delay-measurement file (SPEC 11) or a noise level for synthetic delays.  Out, in
+and either a delay-measurement file (model §11) or a noise level for synthetic delays.  Out, in
 the output directory: ``catalog_estimated.parquet`` (parameters, formal errors, errors against
 truth), ``catalog_estimated.ecsv`` (the same with units, plus ICRS RA/Dec), ``tiles_estimated
 .parquet``, ``summary.json``, ``errors.png``, ``config.toml`` (resolved) and, for synthetic
@@ -137,7 +137,7 @@ def run_gridfit(
     schedule_dir : str or Path
         Directory written by ``simsim schedule``.
     delays_path : str or Path, optional
-        Delay-measurement file (Parquet, SPEC 11).  Exactly one of this and
+        Delay-measurement file (Parquet, model §11).  Exactly one of this and
         ``synthetic_sigma_nm``.
     synthetic_sigma_nm : float, optional
         Fit synthetic delays (:func:`gridfit.synthetic.synthetic_delays`) with this noise per

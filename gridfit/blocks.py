@@ -1,4 +1,4 @@
-"""Grid solution (SPEC 13), linear algebra of the reduced star system: block Cholesky.
+"""Grid solution (model §13), linear algebra of the reduced star system: block Cholesky.
 
 In: the diagonal and sub-diagonal blocks of a symmetric positive-definite block-tridiagonal
 matrix.  Out: its Cholesky factor, solves with it, and its *selected inverse* (the diagonal and

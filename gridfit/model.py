@@ -1,11 +1,11 @@
-"""Grid solution (SPEC 13), the observation model and its Jacobian.
+"""Grid solution (model §13), the observation model and its Jacobian.
 
 In: star parameters (λ, β, μ_λ*, μ_β, ϖ at t_ref, as in :mod:`fullsim.mission.sky`), observation
 times, and per-tile baseline state (scheduled body axes, two rotation angles, offset, length).
 Out: model delays ``d = B_tile · u_star(t) + C_tile`` in metres and their partial derivatives
 with respect to the star and tile updates used by the Gauss–Newton solver.
 
-Parameterisation (choices where SPEC 13 leaves room):
+Parameterisation (choices where model §13 leaves room):
 
 - Star updates are ``(δλ*, δβ, δμ_λ*, δμ_β, δϖ)`` with ``δλ* = δλ cos β``, so that every
   position unknown is an angle on the sky in radians; proper motions in rad/yr, parallax in

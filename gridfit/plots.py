@@ -1,4 +1,4 @@
-"""Grid solution (SPEC 13) figure: errors on the sky and against the formal errors.
+"""Grid solution (model §13) figure: errors on the sky and against the formal errors.
 
 In: the estimated catalog table of :mod:`gridfit.app` (positions, formal errors, errors against
 the truth).  Out: ``errors.png`` — sky maps (Hammer projection, ecliptic) of the position errors

@@ -1,4 +1,4 @@
-"""Grid solution (SPEC 13), scoring against the truth.
+"""Grid solution (model §13), scoring against the truth.
 
 In: estimated and true star parameters at t_ref (``[N, 5]``, units of
 :func:`fullsim.mission.sky.catalog_params`) and optionally the formal errors.  Out: the catalog
@@ -80,7 +80,7 @@ def fit_rotation_spin(err: np.ndarray, truth: np.ndarray) -> tuple[np.ndarray, n
 
 
 def score(est: np.ndarray, truth: np.ndarray, formal: np.ndarray | None = None) -> dict:
-    """The catalog error of SPEC 13 and what was removed.
+    """The catalog error of model §13 and what was removed.
 
     Parameters
     ----------

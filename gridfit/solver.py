@@ -1,4 +1,4 @@
-"""Grid solution (SPEC 13): Gauss–Newton with per-tile elimination.
+"""Grid solution (model §13): Gauss–Newton with per-tile elimination.
 
 In: the delay-measurement table (docs/schemas.md), the a-priori catalog, the catalog epoch and
 optionally the a-priori schedule (for the tiles' body axes).  Out: a :class:`GridSolution`
@@ -33,7 +33,7 @@ Method:
    normal matrix), from the selected inverse of the blocks plus the low-rank border terms;
    tile errors include their correlation with the stars of the tile.
 
-Choices where SPEC 13 leaves room: see :mod:`gridfit.model` for the parameterisation.  The
+Choices where model §13 leaves room: see :mod:`gridfit.model` for the parameterisation.  The
 no-net-rotation/spin conditions are Σ_i M_iᵀ Δ_i = 0 over the observed stars with uniform
 weights, Δ_i = (Δλ cos β_apriori, Δβ) of the positions at t_ref (and the proper-motion
 differences for the spin), M_i the 2×3 map from a rotation vector to (δλ*, δβ): the standard
@@ -403,7 +403,7 @@ def solve(
     chunk_pairs: int = 400_000,
     blas_threads: int | None = 1,
 ) -> GridSolution:
-    """Solve the global grid (SPEC 13).
+    """Solve the global grid (model §13).
 
     Parameters
     ----------
@@ -418,7 +418,7 @@ def solve(
         A-priori schedule; its ``boresight_*`` columns give the tiles' ẑ axes (else ẑ is
         the mean target direction made perpendicular to B_reg).
     baseline_length : {"fixed", "global", "per_tile"}
-        Design length (default, SPEC 13), one global length parameter, or a length per tile
+        Design length (default, model §13), one global length parameter, or a length per tile
         (diagnostic only: it frees each tile's scale).
     tolerance_uas : float
         Stop when the largest update is below this: star parameters in µas (µas/yr), tile

@@ -1,4 +1,4 @@
-"""Synthetic delay measurements for the grid fit (SPEC 13 tests and benchmarks).
+"""Synthetic delay measurements for the grid fit (model §13 tests and benchmarks).
 
 In: a schedule table (true or a-priori: only its tile columns and the target ids are read), the
 truth catalog, the catalog epoch, a noise level and a seed.  Out: a delay table in the schema

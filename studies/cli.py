@@ -52,7 +52,7 @@ def resolve(config: Path | None, seed: int | None) -> tuple[Config, int]:
 
 @app.command()
 def schedule(config: ConfigOpt = None, out: OutOpt = Path("out/schedule"), seed: SeedOpt = None):
-    """Generate the catalogs and the observing schedule (SPEC 2-3)."""
+    """Generate the catalogs and the observing schedule (model §2-3)."""
     from fullsim.mission.io import command_line
     from studies.common import make_schedule_dir
 
@@ -104,7 +104,7 @@ def run(
         bool, typer.Option("--force", help="Discard an earlier run with another config/seed.")
     ] = False,
 ):
-    """Run the scheduled observations through a simulator; write delays.parquet (SPEC 11)."""
+    """Run the scheduled observations through a simulator; write delays.parquet (model §11)."""
     from studies.mission import parse_tiles, run_mission
     from studies.runner import RunDirError
 
@@ -148,7 +148,7 @@ def gridfit(
     schedule: Annotated[Path, typer.Option("--schedule", help="Schedule directory.")],
     out: OutOpt = Path("out/gridfit"),
     delays: Annotated[
-        Path | None, typer.Option("--delays", help="Delay file (SPEC 11) to solve.")
+        Path | None, typer.Option("--delays", help="Delay file (model §11) to solve.")
     ] = None,
     synthetic_sigma_nm: Annotated[
         float | None,
@@ -161,7 +161,7 @@ def gridfit(
         typer.Option("--baseline-length", help="fixed (default), global, per_tile (diagnostic)."),
     ] = None,
 ):
-    """Global grid solution of a delay file, scored against the truth (SPEC 13)."""
+    """Global grid solution of a delay file, scored against the truth (model §13)."""
     from gridfit.app import run_gridfit
 
     if (delays is None) == (synthetic_sigma_nm is None):
@@ -262,7 +262,7 @@ def study(
         int | None, typer.Option("--workers", help="Workers of the embedded cluster.")
     ] = None,
 ):
-    """Run a study of SPEC 15: results table (Parquet + CSV), summary.json and plots."""
+    """Run a study of model §15: results table (Parquet + CSV), summary.json and plots."""
     from studies.registry import run_study
     from studies.runner import RunDirError
 
@@ -299,7 +299,7 @@ def calibrate(
         Path | None, typer.Option("--file", help="With --show: the file (default: shipped).")
     ] = None,
 ):
-    """Recalibrate the surrogate's white-light law from full-simulator runs (SPEC 14)."""
+    """Recalibrate the surrogate's white-light law from full-simulator runs (model §14)."""
     import json as _json
 
     from fastsim.law import DEFAULT_CALIBRATION, REQUIRED_FIELDS, load_law

@@ -22,6 +22,7 @@ import pandas as pd
 from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, read_toml
 
 __all__ = [
+    "add_field_error",
     "RESULTS_NAME",
     "load_study_config",
     "parse_option",
@@ -45,7 +46,7 @@ def load_study_config(path: str | Path | None) -> tuple[Config, dict[str, Any]]:
     Parameters
     ----------
     path : str, Path or None
-        A TOML run file; ``None`` gives the SPEC defaults and no options.
+        A TOML run file; ``None`` gives the model defaults and no options.
 
     Returns
     -------
@@ -266,3 +267,48 @@ def make_schedule_dir(
     extra = {"wall_s": time.perf_counter() - t0, **summary_extra}
     summary = write_schedule_dir(sched, cfg, out, seed, **extra)
     return sched, summary
+
+
+def add_field_error(
+    delays: pd.DataFrame, obs_true: pd.DataFrame, field_error
+) -> tuple[pd.DataFrame, np.ndarray]:
+    """A delay table with a field-dependent delay-line error added to every reported delay.
+
+    A calibration error of the science delay line that depends only on the star's place in the
+    field enters the delay-line metrology, hence every readout's regularised delay and the
+    reported delay, as one constant per observation (model §15.1): adding it to ``delay_m`` of
+    a run made without it is the same as simulating with it (tested to < 1 pm, both
+    fidelities, in ``tests/studies/test_studies.py``).  This is how sweeps over such an error
+    reuse one simulation.
+
+    Parameters
+    ----------
+    delays : DataFrame
+        A delay-measurement table (model §11, docs/schemas.md).
+    obs_true : DataFrame
+        The true schedule (``obs_id``, ``offset_az``, ``offset_el``) of those observations.
+    field_error : callable
+        ``field_error(offset_az, offset_el) -> metres`` of the normalised body-frame offsets
+        (arrays ``[N]``; |offset| ≤ 1 inside the FoR), e.g. a user's own error model.
+
+    Returns
+    -------
+    delays : DataFrame
+        A copy with ``delay_m`` increased by the error (truth columns unchanged).
+    term_m : ndarray[N]
+        The error added to each row, metres.
+    """
+    pos = pd.Index(obs_true["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
+    if (pos < 0).any():
+        raise ValueError("the delay table holds observations that are not in the schedule")
+    az = obs_true["offset_az"].to_numpy(np.float64)[pos]
+    el = obs_true["offset_el"].to_numpy(np.float64)[pos]
+    term = np.asarray(field_error(az, el), dtype=np.float64)
+    if term.shape != az.shape or not np.isfinite(term).all():
+        raise ValueError(
+            f"field_error must return {len(az)} finite values (metres), one per observation; "
+            f"got shape {term.shape}"
+        )
+    out = delays.copy()
+    out["delay_m"] = out["delay_m"].to_numpy(np.float64) + term
+    return out, term

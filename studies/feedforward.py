@@ -1,4 +1,4 @@
-"""SPEC 15.3, feed-forward and regularisation diagnostics (``simsim study feed-forward``).
+"""model §15.3, feed-forward and regularisation diagnostics (``simsim study feed-forward``).
 
 In: a resolved configuration, a seed and the options below.  Out, in the output directory:
 ``results.parquet`` / ``results.csv`` (one row per science readout of the observation: time,
@@ -110,7 +110,7 @@ def run_feedforward(
     progress: bool = True,
     **options: Any,
 ) -> dict[str, Any]:
-    """Run the SPEC 15.3 study (one observation, in this process); see the module docstring.
+    """Run the model §15.3 study (one observation, in this process); see the module docstring.
 
     ``scheduler`` and ``n_workers`` are accepted for a uniform interface and not used.
     """

@@ -1,4 +1,4 @@
-"""Mission runs: a schedule through a simulator into the delay file (SPEC 11), in parallel.
+"""Mission runs: a schedule through a simulator into the delay file (model §11), in parallel.
 
 In: a schedule directory (``simsim schedule``), a resolved configuration, a seed, the fidelity
 (``full`` or ``fast``), an optional tile selection.  Out, in the output directory:

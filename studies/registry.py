@@ -56,7 +56,7 @@ def run_study(
     progress: bool = True,
     **options: Any,
 ) -> dict[str, Any]:
-    """Run one study of SPEC 15 and write its outputs in ``out_dir``.
+    """Run one study of model §15 and write its outputs in ``out_dir``.
 
     Parameters
     ----------
@@ -64,7 +64,7 @@ def run_study(
         One of :data:`STUDIES`.
     cfg : Config, path or None
         The resolved configuration, or a study TOML file (its ``[study]`` table gives
-        options), or None for the SPEC defaults.
+        options), or None for the model defaults.
     out_dir : str or Path
         Output directory (created).  Rerunning the same command in it resumes: finished
         simulator batches and sweep points are reused.

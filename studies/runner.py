@@ -1,4 +1,4 @@
-"""Parallel, resumable task runner (DESIGN decisions 4-6; runs SPEC 15 sweeps and mission runs).
+"""Parallel, resumable task runner (DESIGN decisions 4-6; runs model §15 sweeps and mission runs).
 
 In: a run directory, an ordered list of :class:`TaskSpec`, a top-level task function
 ``TaskSpec -> pandas.DataFrame`` and a *fingerprint* (the science state that decides the results:

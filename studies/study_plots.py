@@ -1,4 +1,4 @@
-"""Figures of the SPEC 15 studies (headless: bare matplotlib ``Figure`` on the Agg canvas).
+"""Figures of the model §15 studies (headless: bare matplotlib ``Figure`` on the Agg canvas).
 
 In: the studies' result tables (pandas) and fits.  Out: PNG files of a fixed pixel size (the
 figure size in inches times ``DPI``; no tight bounding box, so the size is known in advance):
@@ -101,7 +101,7 @@ def plot_uncalibrated(
     check: pd.DataFrame | None = None,
     title: str = "",
 ) -> Path:
-    """Catalog error against σ_u (SPEC 15.1): both forms, the fitted law, the check.
+    """Catalog error against σ_u (model §15.1): both forms, the fitted law, the check.
 
     Parameters
     ----------
@@ -200,7 +200,7 @@ def plot_uncalibrated(
 
 
 def plot_wl_bias(path: str | Path, table: pd.DataFrame, title: str = "") -> Path:
-    """Delay and visibility bias against the fixed offset (SPEC 15.2).
+    """Delay and visibility bias against the fixed offset (model §15.2).
 
     Parameters
     ----------
@@ -247,7 +247,7 @@ def plot_wl_bias(path: str | Path, table: pd.DataFrame, title: str = "") -> Path
 def plot_feedforward(
     path: str | Path, readouts: pd.DataFrame, t0_s: float, summary: dict, title: str = ""
 ) -> Path:
-    """Residual white-light delay and regularised delays against time (SPEC 15.3).
+    """Residual white-light delay and regularised delays against time (model §15.3).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""SPEC 15.1, the uncalibrated delay-line error study (``simsim study uncalibrated-delay``).
+"""model §15.1, the uncalibrated delay-line error study (``simsim study uncalibrated-delay``).
 
 In: a resolved configuration (its scale: schedule, fastsim step τ), a seed and the study
 options below.  Out, in the output directory: ``results.parquet`` / ``results.csv`` (one row
@@ -10,7 +10,7 @@ make the study resumable: ``schedule/``, ``sim/`` (simulator runs), ``sweep/`` (
 and parts of the grid fits), ``check/`` (the check scale's schedule, runs and grid fits) and
 ``points/<label>/`` (every grid fit's estimated catalog and summary).
 
-Method.  The field-dependent error of SPEC 15.1 is a constant per observation added to the
+Method.  The field-dependent error of model §15.1 is a constant per observation added to the
 science delay-line metrology (``BatchSetup.line_offset``); the delay lines are set by the
 feed-forward from the expected and guide delays, never from the science metrology, so the
 regularised delay of every readout, and the reported delay, gain exactly that constant and
@@ -36,7 +36,7 @@ Options (``[study]`` table of the study file, or keyword arguments):
   scale; empty: the main scale).  The check runs the full simulator and the surrogate on the
   check schedule, with σ_u = 0 and σ_u = ``check.sigma_u_nm`` for each form.
 
-Choices where SPEC leaves room (also for docs/model.md):
+Choices where the model leaves room (also for docs/model.md):
 
 - Data errors of the fit.  A point's catalog error is an RMS over 2 N_stars coordinates; its
   statistical error is taken as err_pos / √(2 N_stars), i.e. an effective N_stars independent
@@ -75,6 +75,7 @@ import pandas as pd
 from fullsim.mission.config import Config, config_from_dict, dump_config
 from fullsim.whpert import uncalibrated_error_m
 from studies.common import (
+    add_field_error,
     check_options,
     ensure_schedule,
     json_clean,
@@ -185,7 +186,7 @@ def add_uncalibrated(
     Parameters
     ----------
     delays : DataFrame
-        A delay-measurement table (SPEC 11) simulated without the uncalibrated error.
+        A delay-measurement table (model §11) simulated without the uncalibrated error.
     obs_true : DataFrame
         The true schedule (``obs_id``, ``offset_az``, ``offset_el``) of those observations.
     cfg : Config
@@ -200,19 +201,11 @@ def add_uncalibrated(
     term_m : ndarray[N]
         The error added to each row, metres.
     """
-    pos = pd.Index(obs_true["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
-    if (pos < 0).any():
-        raise ValueError("the delay table holds observations that are not in the schedule")
-    term = uncalibrated_error_m(
-        cfg, seed, obs_true["offset_az"].to_numpy()[pos], obs_true["offset_el"].to_numpy()[pos]
-    )
-    out = delays.copy()
-    out["delay_m"] = out["delay_m"].to_numpy(np.float64) + term
-    return out, term
+    return add_field_error(delays, obs_true, lambda az, el: uncalibrated_error_m(cfg, seed, az, el))
 
 
 def catalog_law(sigma_u_pm: np.ndarray, sigma0_uas: float, sigma_k_pm: float) -> np.ndarray:
-    """σ_catalog = σ₀ √(1 + (σ_u/σ_k)²), µas, for σ_u in pm (SPEC 15.1)."""
+    """σ_catalog = σ₀ √(1 + (σ_u/σ_k)²), µas, for σ_u in pm (model §15.1)."""
     s = np.asarray(sigma_u_pm, dtype=np.float64)
     return sigma0_uas * np.sqrt(1.0 + (s / sigma_k_pm) ** 2)
 
@@ -453,7 +446,7 @@ def run_uncalibrated(
     progress: bool = True,
     **options: Any,
 ) -> dict[str, Any]:
-    """Run the SPEC 15.1 study; see the module docstring for the options and outputs.
+    """Run the model §15.1 study; see the module docstring for the options and outputs.
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""SPEC 15.2, the white-light bias study (``simsim study white-light-bias``).
+"""model §15.2, the white-light bias study (``simsim study white-light-bias``).
 
 In: the instrument, error and fringe sections of a configuration, a seed and the options
 below.  Out, in the output directory: ``results.parquet`` / ``results.csv`` (one row per case,
@@ -26,7 +26,7 @@ Options: ``offset_max_nm`` (100) and ``n_offsets`` (21): offsets evenly spaced o
 1 ms and a 12th-magnitude star read every 100 ms, co-adding 100 ramps); ``chunk`` (50 000
 readouts per batched evaluation).
 
-Note (a property of SPEC 7-8, not a choice): the two default cases have the same expected
+Note (a property of model §7-8, not a choice): the two default cases have the same expected
 counts per cell and readout (F₀ N_co = 30 × 1 = 0.3 × 100) and the same readout noise, so
 with a fixed offset their biases agree within the errors; they differ in the simulator only
 through the motion of the fringe during the 100 co-added ramps.
@@ -97,7 +97,7 @@ def bias_table(
     n_readouts: int,
     chunk: int = 50_000,
 ) -> pd.DataFrame:
-    """Mean delay and visibility biases of the fringe estimator at fixed offsets (SPEC 15.2).
+    """Mean delay and visibility biases of the fringe estimator at fixed offsets (model §15.2).
 
     Parameters
     ----------
@@ -229,7 +229,7 @@ def run_wl_bias(
     progress: bool = True,
     **options: Any,
 ) -> dict[str, Any]:
-    """Run the SPEC 15.2 study in this process (seconds to a minute); see the module docstring.
+    """Run the model §15.2 study in this process (seconds to a minute); see the module docstring.
 
     ``scheduler`` and ``n_workers`` are accepted for a uniform interface and not used: the
     whole study is a few batched tensor evaluations.
@@ -247,7 +247,7 @@ def run_wl_bias(
     files.update(write_results(out, table, cfg, seed, "study.white-light-bias"))
     plot = plot_wl_bias(
         out / "white_light_bias.png", table,
-        title="fringe-estimator bias at a fixed delay offset, feed-forward off (SPEC 15.2)",
+        title="fringe-estimator bias at a fixed delay offset, feed-forward off (model §15.2)",
     )  # fmt: skip
     files["white_light_bias.png"] = str(plot)
     cases = {}

@@ -4,9 +4,9 @@ Reads a TOML run file and returns a frozen :class:`Config`; writes the resolved 
 beside every output.  In: TOML text or a path.  Out: ``Config`` objects, ``ConfigError`` with
 one message naming every offending key, its value and what is allowed.
 
-Every physical parameter of SPEC.md lives here, in SI-with-unit-suffix names (``_m``, ``_s``,
-``_deg``, ``_arcsec``, ``_mas``...).  Defaults are the SPEC values; ``configs/*.toml`` only
-change the scale.
+Every physical parameter of the model (docs/model.md) lives here, in SI-with-unit-suffix names
+(``_m``, ``_s``, ``_deg``, ``_arcsec``, ``_mas``...).  Defaults are the model's values;
+``configs/*.toml`` only change the scale.
 """
 
 from __future__ import annotations
@@ -42,7 +42,7 @@ class RunSection(_Section):
 
 
 class SkySection(_Section):
-    """SPEC 2: truth and a-priori catalogs."""
+    """model §2: truth and a-priori catalogs."""
 
     n_grid: Annotated[int, Field(ge=1, le=1_000_000)] = 3000
     n_guide: Annotated[int, Field(ge=2, le=10_000_000)] = 20_000
@@ -73,7 +73,7 @@ class SkySection(_Section):
 
 
 class ScheduleSection(_Section):
-    """SPEC 3: fields, tiles and timing."""
+    """model §3: fields, tiles and timing."""
 
     mission_years: Annotated[float, Field(gt=0, le=20)] = 5.0
     n_tiles: Annotated[int, Field(ge=1, le=1_000_000)] = 27_000
@@ -91,7 +91,7 @@ class ScheduleSection(_Section):
 
 
 class SpacecraftSection(_Section):
-    """SPEC 4: geometry, as-built offsets, motions, roll estimator."""
+    """model §4: geometry, as-built offsets, motions, roll estimator."""
 
     design: Literal["sim_classic"] = "sim_classic"
     as_built_sigma_m: NonNegFloat = 3e-6
@@ -113,7 +113,7 @@ class SpacecraftSection(_Section):
 
 
 class InstrumentSection(_Section):
-    """SPEC 5-7: time structure, delay lines, feed-forward and white-light fringes."""
+    """model §5-7: time structure, delay lines, feed-forward and white-light fringes."""
 
     substeps: Annotated[int, Field(ge=1, le=64)] = 8
     lead_in_ms: Annotated[int, Field(ge=0, le=10_000)] = 50
@@ -144,7 +144,7 @@ class InstrumentSection(_Section):
 
 
 class ErrorsSection(_Section):
-    """SPEC 8: every error source, each switchable."""
+    """model §8: every error source, each switchable."""
 
     gauge_white_m: NonNegFloat = 1.3e-9
     gauge_walk_m: NonNegFloat = 0.8e-9
@@ -166,18 +166,18 @@ class ErrorsSection(_Section):
 
 
 class FringeSection(_Section):
-    """SPEC 9: fringe estimation options."""
+    """model §9: fringe estimation options."""
 
     bias_correction: bool = True
     # Phase-consistency chi-square (3 degrees of freedom) above which a readout is lock-lost;
     # the in-lock tail measured over 1.2e7 readouts ends near 45 (fullsim/fring.py).
     lock_chi2_threshold: Annotated[float, Field(gt=0)] = 60.0
-    # Test switch (SPEC 4 tests): replace FRING's estimate by the true mean residual delay.
+    # Test switch (model §4 tests): replace FRING's estimate by the true mean residual delay.
     perfect_fringe: bool = False
 
 
 class FastsimSection(_Section):
-    """SPEC 12: the surrogate step and its calibration file."""
+    """model §12: the surrogate step and its calibration file."""
 
     step_ms: Annotated[float, Field(ge=1, le=100)] = 10.0
     calibration_file: str = ""
@@ -191,7 +191,7 @@ class FastsimSection(_Section):
 
 
 class GridfitSection(_Section):
-    """SPEC 13: the grid solution."""
+    """model §13: the grid solution."""
 
     tolerance_uas: PosFloat = 1e-3
     max_iterations: Annotated[int, Field(ge=1, le=100)] = 10

@@ -1,4 +1,4 @@
-"""Reproducible random streams (SPEC 1, DESIGN decision 3).
+"""Reproducible random streams (model §1, DESIGN decision 3).
 
 Every random quantity is drawn from a stream keyed by (run seed, purpose, keys...), built with
 numpy's SeedSequence and the PCG64DXSM generator, so the same seed gives the same

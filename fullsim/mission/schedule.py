@@ -1,10 +1,10 @@
-"""Step 0, the observing schedule (SPEC 3).
+"""Step 0, the observing schedule (model §3).
 
 In: the configuration (sky and schedule sections) and a seed.  Out: a :class:`Schedule` with
 the truth and a-priori catalogs and the true and a-priori observation tables of
 ``docs/schemas.md`` (one row per observation, tile columns repeated), plus a summary.
 
-Choices where SPEC leaves room (also in ``docs/model.md``):
+Choices where the model leaves room (also in ``docs/model.md``):
 
 - Field centres: a Fibonacci lattice on the sphere (near-uniform for any count; 768 points give
   a spacing of ~7.3°).
@@ -44,7 +44,7 @@ from fullsim.mission.sky import (
 
 __all__ = ["Schedule", "make_schedule", "fibonacci_sphere", "SCIENCE_BASELINE_M"]
 
-# Design length of the science baseline S1 -> S7 (SPEC 4); B_reg has this length.
+# Design length of the science baseline S1 -> S7 (model §4); B_reg has this length.
 SCIENCE_BASELINE_M = 10.0
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
 
@@ -152,7 +152,7 @@ def _pairs_for_tiles(field_of_tile: np.ndarray, cand_f: np.ndarray, cand_s: np.n
 
 
 def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) -> Schedule:
-    """Generate catalogs and the five-year schedule (SPEC 2–3).
+    """Generate catalogs and the five-year schedule (model §2–3).
 
     Parameters
     ----------

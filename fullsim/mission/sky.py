@@ -1,4 +1,4 @@
-"""Step 0, the sky model (SPEC 2): catalogs, position of date and its partial derivatives.
+"""Step 0, the sky model (model §2): catalogs, position of date and its partial derivatives.
 
 In: the sky section of the configuration, a seed, times in seconds from mission start.
 Out: truth and a-priori catalog tables (pandas, one row per star), unit vectors of date
@@ -59,7 +59,7 @@ def orbit_position_au(t_s: np.ndarray) -> np.ndarray:
     """Barycentric spacecraft position in AU, ``t.shape + (3,)``.
 
     A circular 1 AU orbit in the ecliptic plane with a one-year period, at longitude 0 at
-    mission start (``t = 0``); the drift of an Earth-trailing orbit is neglected (SPEC 2).
+    mission start (``t = 0``); the drift of an Earth-trailing orbit is neglected (model §2).
     """
     phase = 2.0 * np.pi * np.asarray(t_s, dtype=np.float64) / YEAR_S
     return np.stack([np.cos(phase), np.sin(phase), np.zeros_like(phase)], axis=-1)
@@ -76,7 +76,7 @@ def _split(params: np.ndarray):
 
 
 def position_of_date(params: np.ndarray, t_s: np.ndarray, t_ref_s: float) -> np.ndarray:
-    """Unit direction of date of stars in the ecliptic frame (SPEC 2).
+    """Unit direction of date of stars in the ecliptic frame (model §2).
 
     Parameters
     ----------
@@ -184,7 +184,7 @@ def catalog_params(cat: pd.DataFrame) -> np.ndarray:
 
 
 def make_catalogs(sky, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
-    """Draw the truth and a-priori catalogs of grid and guide stars (SPEC 2).
+    """Draw the truth and a-priori catalogs of grid and guide stars (model §2).
 
     Parameters
     ----------

@@ -1,4 +1,4 @@
-"""The spacecraft (SPEC 4): geometry table, laser gauges, as-built offsets and truth motions.
+"""The spacecraft (model §4): geometry table, laser gauges, as-built offsets and truth motions.
 
 In: a design name, the run seed, tile ids, times since the tile start (s), scheduled attitudes.
 Out: the fiducial table (design positions in the body frame, roles, baselines, the 38 gauges),
@@ -7,9 +7,9 @@ attitude, corner-cube vibration displacements and the true roll seen by the roll
 GEN (truth) reads everything here; DP (``fullsim.structure``) reads only the design table, the
 gauge list and the rotation convention.
 
-Conventions and choices (where SPEC 4 leaves room):
+Conventions and choices (where model §4 leaves room):
 
-- Body frame as SPEC 1: x̂ along the siderostat bench, ẑ boresight, ŷ = ẑ × x̂.  An attitude
+- Body frame as model §1: x̂ along the siderostat bench, ẑ boresight, ŷ = ẑ × x̂.  An attitude
   matrix R maps body vectors to inertial ones.
 - Small rotations are parameterised by (roll, pitch, yaw) = (a, b, c) about body (x̂, ŷ, ẑ)
   with R_small = R_x(a) R_y(b) R_z(c) (intrinsic x-y'-z'', right-handed, active), exact for any
@@ -20,7 +20,7 @@ Conventions and choices (where SPEC 4 leaves room):
   convention (:func:`roll_angle`); DP's attitude fit uses the same parameterisation, so the
   measured roll and the fitted roll are one quantity.
 - Rocking: slot k = floor(t/T) from the tile start rotates about axis k mod 3 (x̂, ŷ, ẑ, x̂...).
-  The shape sin(2x) sin²(x) peaks at x = π/3 with value 3√3/8 = 0.649519...; SPEC writes the
+  The shape sin(2x) sin²(x) peaks at x = π/3 with value 3√3/8 = 0.649519...; the model writes the
   normaliser as 0.6495 (the same number to its four digits).  The code divides by the exact
   3√3/8 so the peak is A exactly (0.6495 would make it A (1 + 2.9e-5)).  Angle, rate and
   second derivative all vanish at the slot ends, so the motion is smooth across switches.
@@ -70,7 +70,7 @@ __all__ = [
     "vibration_m",
 ]
 
-# Peak of sin(2x) sin²(x) (at x = π/3); SPEC 4 quotes it as 0.6495.
+# Peak of sin(2x) sin²(x) (at x = π/3); model §4 quotes it as 0.6495.
 ROCK_SHAPE_PEAK = 3.0 * math.sqrt(3.0) / 8.0
 
 SIDEROSTAT_ROLES = (
@@ -180,7 +180,7 @@ def _make_geometry(
     )
 
 
-# SPEC 4 table ("SIM Classic"-like; approximate, the flight geometry is not public).
+# model §4 table ("SIM Classic"-like; approximate, the flight geometry is not public).
 SIM_CLASSIC = _make_geometry(
     "sim_classic",
     [
@@ -249,14 +249,14 @@ def _incidence_t(geometry: Geometry, device: torch.device) -> Tensor:
 
 
 def as_built_offsets_m(seed: int, sigma_m: float, n_fiducials: int = 12) -> np.ndarray:
-    """As-built minus design positions, fixed for the mission (SPEC 4).
+    """As-built minus design positions, fixed for the mission (model §4).
 
     Parameters
     ----------
     seed : int
         Run seed (stream ``spacecraft.as_built``).
     sigma_m : float
-        Standard deviation per coordinate, metres (SPEC: 3 µm).
+        Standard deviation per coordinate, metres (model default: 3 µm).
     n_fiducials : int
         Number of fiducials N.
 
@@ -314,16 +314,16 @@ def angles_from_rotation(R: Tensor) -> Tensor:
 def rocking_angles(
     t_since_tile_start_s: Tensor, amplitude_rad: float, slot_s: float = 20.0
 ) -> Tensor:
-    """Truth rocking angles (roll, pitch, yaw) at given times since the tile start (SPEC 4).
+    """Truth rocking angles (roll, pitch, yaw) at given times since the tile start (model §4).
 
     Parameters
     ----------
     t_since_tile_start_s : Tensor[...]
         Times since the tile start, seconds, float64.
     amplitude_rad : float
-        Peak angle A, radians (SPEC: 1″).
+        Peak angle A, radians (model default: 1″).
     slot_s : float
-        Slot length T, seconds (SPEC: 20 s).
+        Slot length T, seconds (model default: 20 s).
 
     Returns
     -------
@@ -434,7 +434,7 @@ def vibration_m(t_s: Tensor, freq_hz: Tensor, phase_rad: Tensor, amplitude_m: fl
     phase_rad : Tensor[B, N, 3]
         Phases of each observation's tile, radians.
     amplitude_m : float
-        Amplitude, metres (SPEC: 1 nm).
+        Amplitude, metres (model default: 1 nm).
 
     Returns
     -------

@@ -1,4 +1,4 @@
-"""The surrogate against the full simulator (SPEC 12) and its calibration file (SPEC 14)."""
+"""The surrogate against the full simulator (model §12) and its calibration file (model §14)."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""The surrogate's white metrology errors scale as 1/√(τ / 1 ms) (model.md, Surrogate; SPEC 12).
+"""The surrogate's white metrology errors scale as 1/√(τ / 1 ms) (model.md, Surrogate; model §12).
 
 Reference: the configuration's σ (errors.gauge_white_m, errors.delay_line_white_m,
 spacecraft.roll_sigma_arcsec) divided by √τ.  Checked (1) on :func:`fullsim.whpert.metrology`

@@ -1,4 +1,4 @@
-"""Unit tests of DP step 5 (:mod:`fullsim.dp`) against hand values and the SPEC 6 formulas.
+"""Unit tests of DP step 5 (:mod:`fullsim.dp`) against hand values and the model §6 formulas.
 
 References: the predictor is checked against its model written out here — every W ms the
 means of the last two complete windows (centres t₁ < t₂, in millisecond-centre time
@@ -32,7 +32,7 @@ def _planted(coef: np.ndarray, t: float) -> np.ndarray:
 
 
 def _reference_prediction(coef: np.ndarray, n_fed: int, t: float, window: int) -> np.ndarray:
-    """The SPEC 6 prediction at t after milliseconds 0 … n_fed − 1 were fed (plain loops)."""
+    """The model §6 prediction at t after milliseconds 0 … n_fed − 1 were fed (plain loops)."""
     n_windows = n_fed // window
     if n_windows < 2:
         return _planted(coef, n_fed - 1 + 0.5)  # hold the latest value

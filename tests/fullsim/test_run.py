@@ -1,7 +1,7 @@
-"""The full 1 kHz simulator end to end (SPEC 5-10), against independent references.
+"""The full 1 kHz simulator end to end (model §5-10), against independent references.
 
 The references: the schedule's own B_reg·S (no simulator code), an independent numpy model of
-the rocking baseline built from the SPEC formulas with scipy rotations, and physical
+the rocking baseline built from the model's formulas with scipy rotations, and physical
 invariants (lock held; a broken predictor loses it; batching does not change a bit).
 """
 
@@ -58,7 +58,7 @@ def test_perfect_fringes_no_errors_give_breg_dot_true_star(nominal_small):
 
 
 def mean_true_baseline(rows, cfg, n_ms_lead, n_ms):
-    """⟨R_sched R_rock(t) B_design⟩ over the integration, from SPEC 4 with scipy rotations."""
+    """⟨R_sched R_rock(t) B_design⟩ over the integration, from model §4 with scipy rotations."""
     from fullsim.mission.spacecraft import SIM_CLASSIC
 
     b_body = SIM_CLASSIC.design_baselines_m[0]

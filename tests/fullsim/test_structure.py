@@ -1,4 +1,4 @@
-"""Tests of fullsim.structure (SPEC 10 steps 1-3): structure, baselines and attitude."""
+"""Tests of fullsim.structure (model §10 steps 1-3): structure, baselines and attitude."""
 
 from __future__ import annotations
 

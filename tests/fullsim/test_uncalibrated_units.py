@@ -1,4 +1,4 @@
-"""The field-dependent delay-line calibration error (SPEC 15.1, :func:`uncalibrated_error_m`).
+"""The field-dependent delay-line calibration error (model §15.1, :func:`uncalibrated_error_m`).
 
 References: the cubic form σ_u (δaz³ + δel³) worked out by hand; the random form's defining
 properties (model.md, Studies): over the unit disk zero mean and unit RMS (Monte Carlo over

@@ -63,7 +63,7 @@ def tile_walks():
 
 
 def test_walk_defaults():
-    """SPEC 8: 0.8 nm per √(5 h) for gauges and delay lines, zero at each tile start."""
+    """model §8: 0.8 nm per √(5 h) for gauges and delay lines, zero at each tile start."""
     e = Config().errors
     assert (e.gauge_walk_m, e.delay_line_walk_m) == (0.8e-9, 0.8e-9)
     assert e.walk_reference_s == 5 * 3600.0 and e.walk_mode == "tile"

@@ -1,6 +1,6 @@
 """Tests of WHITE (fringe model, photon/readout noise) and FRING (fringe estimation).
 
-Independent references only: the SPEC numbers, numerical integration of the fringe over the
+Independent references only: the model's numbers, numerical integration of the fringe over the
 cell travel (scipy.integrate.quad), the exact Poisson quantile of scipy.stats, a direct
 nonlinear fit by scipy.optimize.least_squares, planted noiseless delays, and Monte Carlo with
 the statistical tolerance stated at each check.
@@ -26,7 +26,7 @@ from fullsim.white import (
     pzt_cells_m,
 )
 
-SIGMA_R = 3.0  # SPEC 8 readout noise, counts per cell per read
+SIGMA_R = 3.0  # model §8 readout noise, counts per cell per read
 LAM = bin_wavelengths_m(450e-9, 950e-9, 4)
 XBAR, DX = pzt_cells_m(820e-9, 8)
 MATS = fit_matrices(LAM, XBAR, DX)
@@ -73,7 +73,7 @@ def test_bins_and_cells_follow_spec7():
 
 def test_photometry_and_coadd_follow_spec8():
     assert counts_per_cell(7.0) == pytest.approx(30.0, rel=1e-15)
-    # 960 counts per ms over the 32 cells at 7th magnitude (SPEC 7)
+    # 960 counts per ms over the 32 cells at 7th magnitude (model §7)
     assert 32 * counts_per_cell(7.0) == pytest.approx(960.0, rel=1e-15)
     assert counts_per_cell(12.0) == pytest.approx(0.3, rel=1e-12)
     assert coadd_count(counts_per_cell(12.0)) == 100
@@ -290,7 +290,7 @@ def test_formal_delay_error_matches_the_scatter():
 
 
 # ------------------------------------------------------------------------------------------------
-# FRING: lock loss (SPEC 6)
+# FRING: lock loss (model §6)
 
 
 def test_lock_loss_is_flagged_exactly_when_a_bin_wraps_without_noise():

@@ -1,4 +1,4 @@
-"""``simsim gridfit`` driver (SPEC 13): outputs, ICRS export, bad inputs that write nothing."""
+"""``simsim gridfit`` driver (model §13): outputs, ICRS export, bad inputs that write nothing."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Grid-fit observation model (SPEC 13): partials by finite differences, rotations by scipy,
+"""Grid-fit observation model (model §13): partials by finite differences, rotations by scipy,
 block-tridiagonal algebra against dense numpy."""
 
 from __future__ import annotations

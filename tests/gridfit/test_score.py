@@ -1,4 +1,4 @@
-"""Scoring against the truth (SPEC 13): frame rotations, gauge invariance of the score."""
+"""Scoring against the truth (model §13): frame rotations, gauge invariance of the score."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Grid solution (SPEC 13) against independent references: planted truth, a dense solve of the
+"""Grid solution (model §13) against independent references: planted truth, a dense solve of the
 full normal equations, the analytic gauge modes and Monte Carlo against the formal errors."""
 
 from __future__ import annotations
@@ -61,7 +61,7 @@ def truth_in_apriori_gauge(sched, ids):
 
 def dense_system(delays, sched, option="fixed"):
     """Whitened Jacobian of all star and tile parameters at the a-priori point, the residuals
-    and the gauge constraint matrix, built directly from the SPEC 13 model."""
+    and the gauge constraint matrix, built directly from the model §13 model."""
     ids = np.unique(delays["star_id"])
     tiles = np.unique(delays["tile_id"])
     n_s, n_t = len(ids), len(tiles)

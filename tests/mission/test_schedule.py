@@ -1,4 +1,4 @@
-"""Schedule (SPEC 3) at test scale: invariants checked by brute force, reproducibility by bytes."""
+"""Schedule (model §3) at test scale: invariants by brute force, reproducibility by bytes."""
 
 from __future__ import annotations
 
@@ -18,7 +18,7 @@ def vec(df, prefix):
 def test_fibonacci_fields_near_uniform():
     f = fibonacci_sphere(768)
     np.testing.assert_allclose(np.linalg.norm(f, axis=1), 1.0, atol=1e-15)
-    # Nearest-neighbour spacing close to the 7.3° of the SPEC for 768 fields.
+    # Nearest-neighbour spacing close to the 7.3° of the model for 768 fields.
     d = np.degrees(np.arccos(np.clip(f @ f.T, -1, 1)))
     np.fill_diagonal(d, 180.0)
     nn = d.min(axis=1)

@@ -1,4 +1,4 @@
-"""Sky model (SPEC 2) against independent references: exact geometry and finite differences."""
+"""Sky model (model §2) against independent references: exact geometry and finite differences."""
 
 from __future__ import annotations
 

@@ -1,4 +1,4 @@
-"""Tests of fullsim.mission.spacecraft (SPEC 4): geometry, gauges, as-built offsets, motions."""
+"""Tests of fullsim.mission.spacecraft (model §4): geometry, gauges, as-built offsets, motions."""
 
 from __future__ import annotations
 
@@ -30,8 +30,8 @@ from fullsim.mission.spacecraft import (
 ARCSEC = math.pi / 648000.0
 G = SIM_CLASSIC
 
-# SPEC 4 table, typed in again here as the reference.
-SPEC_TABLE = {
+# model §4 table, typed in again here as the reference.
+MODEL_TABLE = {
     "S1": (-5.00, +0.05, 0.00),
     "S2": (-3.80, -0.05, 0.00),
     "S3": (-2.20, +0.05, 0.00),
@@ -67,7 +67,7 @@ def _rz(c_):
 def test_registry_and_design_table():
     assert DESIGNS["sim_classic"] is G
     assert G.n_fiducials == 12
-    for name, xyz in SPEC_TABLE.items():
+    for name, xyz in MODEL_TABLE.items():
         np.testing.assert_array_equal(G.design_m[G.index(name)], xyz)
     assert [G.fiducials[i] for i, r in enumerate(G.roles) if r == "kite"] == KITES
     assert G.roles[G.index("S1")] == G.roles[G.index("S7")] == "science_siderostat"
@@ -150,7 +150,7 @@ def test_rocking_peak_is_amplitude_and_constant_0_6495():
         options={"xatol": 1e-12},
     )
     peak = -res.fun
-    assert round(peak, 4) == 0.6495  # SPEC's constant is right to its 4 digits
+    assert round(peak, 4) == 0.6495  # the model's constant is right to its 4 digits
     assert abs(ROCK_SHAPE_PEAK - peak) < 1e-15
     amp = 1.0 * ARCSEC
     for slot in range(4):
@@ -175,7 +175,7 @@ def test_rocking_axis_sequence_one_axis_at_a_time():
     slot = torch.floor(t / 20.0).long()
     assert torch.all(a[torch.arange(t.numel()), slot % 3].abs() == a.abs().sum(-1))
     assert torch.all(a.abs().sum(-1) > 0)  # never zero away from the slot ends
-    # the formula at one sample, from the SPEC expression with its constant
+    # the formula at one sample, from the model's expression with its constant
     s = 45.3 - 40.0
     ref = ARCSEC / 0.6495 * math.sin(2 * math.pi * s / 20) * math.sin(math.pi * s / 20) ** 2
     got = rocking_angles(torch.tensor(45.3, dtype=torch.float64), ARCSEC, 20.0)[2].item()

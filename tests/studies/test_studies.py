@@ -1,4 +1,4 @@
-"""Tests of the SPEC 15 studies (studies/registry.py, common.py, uncalibrated.py, wl_bias.py,
+"""Tests of the model §15 studies (studies/registry.py, common.py, uncalibrated.py, wl_bias.py,
 feedforward.py, study_plots.py).
 
 Evidence used:
