@@ -45,6 +45,7 @@ from fullsim.whpert import (
     ObsNoise,
     WalkBridge,
     delay_line_zero_points_m,
+    field_error_m,
     uncalibrated_error_m,
     walk_anchors,
 )
@@ -193,7 +194,11 @@ def prepare_batch(
     line_offset = zero[None, :].expand(B, 3).clone()
     line_offset[:, 0] += uncal
     if field_error is not None:
-        line_offset[:, 0] += T(_user_field_error(field_error, rows_true))
+        line_offset[:, 0] += T(
+            field_error_m(
+                field_error, rows_true["offset_az"].to_numpy(), rows_true["offset_el"].to_numpy()
+            )
+        )
     w_start, w_end = walk_anchors(
         seed,
         rows_true["tile_id"].to_numpy(),
@@ -231,19 +236,6 @@ def prepare_batch(
         integ_ms=integ_ms,
         closure_limit=max(_CLOSURE_FLAG_FACTOR * closure_expected, 1e-9),
     )
-
-
-def _user_field_error(field_error, rows_true: pd.DataFrame) -> np.ndarray:
-    """A user's field error at the batch's offsets, checked: finite metres, one per row."""
-    az = rows_true["offset_az"].to_numpy(np.float64)
-    el = rows_true["offset_el"].to_numpy(np.float64)
-    v = np.asarray(field_error(az, el), dtype=np.float64)
-    if v.shape != az.shape or not np.isfinite(v).all():
-        raise ValueError(
-            f"field_error must return {len(az)} finite values (metres), one per observation; "
-            f"got shape {v.shape}"
-        )
-    return v
 
 
 def _gen_static(cfg, seed, rows_true, s_true_body, geometry, step_ms, n_sub, T) -> GenStatic:

@@ -50,6 +50,7 @@ __all__ = [
     "delay_line_zero_points_m",
     "walk_anchors",
     "uncalibrated_error_m",
+    "field_error_m",
     "RandomField",
 ]
 
@@ -343,3 +344,29 @@ def metrology(
     line = line_m + setup.line_offset + white + walk_m[:, N_GAUGE:]
     roll_sigma = setup.sig_roll * white_scale if e.roll else 0.0
     return gauge, line, roll_true_rad + roll_sigma * z_roll
+
+
+def field_error_m(field_error, offset_az: np.ndarray, offset_el: np.ndarray) -> np.ndarray:
+    """A user-defined field-dependent science delay-line error at the given offsets, checked.
+
+    Parameters
+    ----------
+    field_error : callable
+        ``field_error(offset_az, offset_el) -> metres`` of the normalised body-frame offsets.
+    offset_az, offset_el : ndarray[N]
+        Normalised offsets of the science stars (schedule columns; |offset| ≤ 1 in the FoR).
+
+    Returns
+    -------
+    ndarray[N]
+        The error, metres; :class:`ValueError` unless finite and one value per observation.
+    """
+    az = np.asarray(offset_az, dtype=np.float64)
+    el = np.asarray(offset_el, dtype=np.float64)
+    v = np.asarray(field_error(az, el), dtype=np.float64)
+    if v.shape != az.shape or not np.isfinite(v).all():
+        raise ValueError(
+            f"field_error must return {len(az)} finite values (metres), one per observation; "
+            f"got shape {v.shape}"
+        )
+    return v

@@ -178,17 +178,7 @@ def run_gridfit(
         )
         source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
     g = cfg.gridfit
-    sol = solve(
-        delays,
-        sched["catalog_apriori"],
-        t_ref_s,
-        sched["obs_apriori"],
-        baseline_length=g.baseline_length,
-        tolerance_uas=g.tolerance_uas,
-        max_iterations=g.max_iterations,
-        progress=progress,
-    )
-    cat_df, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    sol, cat_df, sc = fit_schedule(delays, sched, g, t_ref_s, progress=progress)
     summary = {
         **_solution_summary(sol),
         "tolerance_uas": g.tolerance_uas,
@@ -205,6 +195,45 @@ def run_gridfit(
         tables.update({"delays_synthetic.parquet": delays, "tiles_true.parquet": tiles_true})
     return _write_outputs(Path(out_dir), tables, meta_out, sol, sc, cfg, seed, t_ref_s, summary,
                           t0)  # fmt: skip
+
+
+def fit_schedule(delays: pd.DataFrame, sched: dict, options, t_ref_s=None, progress=False):
+    """Solve a delay table against a schedule and score it against the schedule's truth.
+
+    Parameters
+    ----------
+    delays : DataFrame
+        Delay-measurement table (model §11).
+    sched : dict
+        A schedule as :func:`fullsim.mission.schedule.read_schedule` returns it.
+    options : GridfitSection
+        The configuration's ``gridfit`` section (baseline length, tolerance, iterations).
+    t_ref_s : float, optional
+        Catalog reference epoch (default: the schedule's).
+    progress : bool
+        tqdm progress bars.
+
+    Returns
+    -------
+    solution : GridSolution
+    catalog : DataFrame
+        Estimated catalog with per-star errors (:func:`gridfit.score.catalog_table`).
+    score : dict
+        The catalog error and what was removed.
+    """
+    t_ref_s = float(sched["meta"]["t_ref_s"]) if t_ref_s is None else float(t_ref_s)
+    sol = solve(
+        delays,
+        sched["catalog_apriori"],
+        t_ref_s,
+        sched["obs_apriori"],
+        baseline_length=options.baseline_length,
+        tolerance_uas=options.tolerance_uas,
+        max_iterations=options.max_iterations,
+        progress=progress,
+    )
+    cat, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    return sol, cat, sc
 
 
 def _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config, seed, baseline_length):

@@ -97,19 +97,12 @@ def grid_fit(
     """
     from fullsim.mission.io import read_parquet
     from fullsim.mission.schedule import read_schedule
-    from gridfit import catalog_table, solve
+    from gridfit import fit_schedule
 
     sched = read_schedule(schedule) if isinstance(schedule, (str, Path)) else schedule
     if not isinstance(delays, pd.DataFrame):
         delays = read_parquet(delays)
-    g = (cfg or Config()).gridfit
-    t_ref_s = float(sched["meta"]["t_ref_s"])
-    sol = solve(
-        delays, sched["catalog_apriori"], t_ref_s, sched["obs_apriori"],
-        baseline_length=g.baseline_length, tolerance_uas=g.tolerance_uas,
-        max_iterations=g.max_iterations,
-    )  # fmt: skip
-    cat, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    sol, cat, sc = fit_schedule(delays, sched, (cfg or Config()).gridfit)
     return GridFit(sol, cat, sc)
 
 

@@ -301,14 +301,11 @@ def add_field_error(
     pos = pd.Index(obs_true["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
     if (pos < 0).any():
         raise ValueError("the delay table holds observations that are not in the schedule")
-    az = obs_true["offset_az"].to_numpy(np.float64)[pos]
-    el = obs_true["offset_el"].to_numpy(np.float64)[pos]
-    term = np.asarray(field_error(az, el), dtype=np.float64)
-    if term.shape != az.shape or not np.isfinite(term).all():
-        raise ValueError(
-            f"field_error must return {len(az)} finite values (metres), one per observation; "
-            f"got shape {term.shape}"
-        )
+    from fullsim.whpert import field_error_m
+
+    term = field_error_m(
+        field_error, obs_true["offset_az"].to_numpy()[pos], obs_true["offset_el"].to_numpy()[pos]
+    )
     out = delays.copy()
     out["delay_m"] = out["delay_m"].to_numpy(np.float64) + term
     return out, term

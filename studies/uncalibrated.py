@@ -280,8 +280,7 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
     """
     from fullsim.mission.io import provenance, read_parquet, write_json_atomic, write_parquet
     from fullsim.mission.schedule import read_schedule
-    from gridfit import solve
-    from gridfit.score import catalog_table
+    from gridfit import fit_schedule
 
     p = task.params
     cfg = config_from_dict(json.loads(p["config_json"]))
@@ -292,14 +291,8 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
     sched = read_schedule(p["schedule_dir"])
     t_ref_s = float(sched["meta"]["t_ref_s"])
     delays, term = add_uncalibrated(read_parquet(delays_path), sched["obs_true"], cfg, seed)
-    g = cfg.gridfit
     t0 = time.perf_counter()
-    sol = solve(
-        delays, sched["catalog_apriori"], t_ref_s, sched["obs_apriori"],
-        baseline_length=g.baseline_length, tolerance_uas=g.tolerance_uas,
-        max_iterations=g.max_iterations,
-    )  # fmt: skip
-    cat, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
+    sol, cat, sc = fit_schedule(delays, sched, cfg.gridfit, t_ref_s)
     fit_s = time.perf_counter() - t0
     out = Path(p["point_dir"])
     out.mkdir(parents=True, exist_ok=True)
