@@ -21,6 +21,9 @@ import numpy as np
 import pandas as pd
 
 from fullsim.mission.config import Config, dump_config, load_config
+from fullsim.mission.delayfile import validate_against_schedule, validate_delays
+from fullsim.mission.io import check_out_dir
+from fullsim.mission.schedule import schedule_digest
 from gridfit.export import ecliptic_to_icrs
 from gridfit.score import catalog_table
 from gridfit.solver import BASELINE_OPTIONS, GridSolution, solve
@@ -65,17 +68,23 @@ def _resolve_config(config, schedule_dir: Path, meta: dict) -> Config:
     return Config()
 
 
-def _read_delays(path: Path) -> pd.DataFrame:
-    from fullsim.mission.io import read_parquet
+def _read_delays(path: Path) -> tuple[pd.DataFrame, dict | None]:
+    """The delay table and its provenance (None for a file without SIMsim metadata)."""
+    from fullsim.mission.io import read_parquet, read_provenance
 
     if not path.is_file():
         raise ValueError(f"delay file {str(path)!r} does not exist")
     try:
-        return read_parquet(path)
+        df = read_parquet(path)
     except Exception as exc:  # pyarrow raises several types for a file that is not Parquet
         raise ValueError(
             f"delay file {str(path)!r} is not a readable Parquet table: {exc}"
         ) from None
+    try:
+        meta = read_provenance(path)
+    except ValueError:
+        meta = None
+    return df, meta
 
 
 def _ecsv_table(df: pd.DataFrame, meta: dict):
@@ -166,11 +175,13 @@ def run_gridfit(
     from fullsim.mission.io import provenance
 
     t0 = time.perf_counter()
-    sched, cfg, seed, t_ref_s = _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config,
-                                        seed, baseline_length)  # fmt: skip
+    sched, cfg, seed, t_ref_s = _inputs(out_dir, schedule_dir, synthetic_sigma_nm, delays_path,
+                                        config, seed, baseline_length)  # fmt: skip
     tiles_true = None
+    delays_meta = digest = None
     if delays_path is not None:
-        delays = _read_delays(Path(delays_path))
+        delays, delays_meta = _read_delays(Path(delays_path))
+        digest = schedule_digest(schedule_dir)
         source = {"delays": str(delays_path)}
     else:
         delays, tiles_true = synthetic_delays(
@@ -178,7 +189,8 @@ def run_gridfit(
         )
         source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
     g = cfg.gridfit
-    sol, cat_df, sc = fit_schedule(delays, sched, g, t_ref_s, progress=progress)
+    sol, cat_df, sc = fit_schedule(delays, sched, g, t_ref_s, progress=progress,
+                                   delays_meta=delays_meta, schedule_sha256=digest)  # fmt: skip
     summary = {
         **_solution_summary(sol),
         "tolerance_uas": g.tolerance_uas,
@@ -197,7 +209,10 @@ def run_gridfit(
                           t0)  # fmt: skip
 
 
-def fit_schedule(delays: pd.DataFrame, sched: dict, options, t_ref_s=None, progress=False):
+def fit_schedule(
+    delays: pd.DataFrame, sched: dict, options, t_ref_s=None, progress=False, delays_meta=None,
+    schedule_sha256=None,
+):  # fmt: skip
     """Solve a delay table against a schedule and score it against the schedule's truth.
 
     Parameters
@@ -212,6 +227,9 @@ def fit_schedule(delays: pd.DataFrame, sched: dict, options, t_ref_s=None, progr
         Catalog reference epoch (default: the schedule's).
     progress : bool
         tqdm progress bars.
+    delays_meta, schedule_sha256 : optional
+        The delay file's provenance and the schedule's digest: the delays must have been made
+        from this schedule (:func:`fullsim.mission.delayfile.validate_against_schedule`).
 
     Returns
     -------
@@ -222,6 +240,8 @@ def fit_schedule(delays: pd.DataFrame, sched: dict, options, t_ref_s=None, progr
         The catalog error and what was removed.
     """
     t_ref_s = float(sched["meta"]["t_ref_s"]) if t_ref_s is None else float(t_ref_s)
+    validate_delays(delays, sched["catalog_apriori"], sched["obs_apriori"])
+    validate_against_schedule(delays, sched["obs_apriori"], delays_meta, schedule_sha256)
     sol = solve(
         delays,
         sched["catalog_apriori"],
@@ -236,11 +256,13 @@ def fit_schedule(delays: pd.DataFrame, sched: dict, options, t_ref_s=None, progr
     return sol, cat, sc
 
 
-def _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config, seed, baseline_length):
+def _inputs(out_dir, schedule_dir, synthetic_sigma_nm, delays_path, config, seed,
+            baseline_length):  # fmt: skip
     """Validate the arguments; read the schedule; resolve the configuration and the seed."""
     from fullsim.mission.schedule import read_schedule
 
     sdir = Path(schedule_dir)
+    check_out_dir(out_dir, "gridfit")
     if (delays_path is None) == (synthetic_sigma_nm is None):
         raise ValueError("give exactly one of a delay file (--delays) and --synthetic-sigma-nm")
     if synthetic_sigma_nm is not None and not synthetic_sigma_nm > 0:
@@ -288,6 +310,19 @@ def _solution_summary(sol: GridSolution) -> dict:
         "n_obs_flagged": sol.n_obs_flagged,
         "n_tiles_excluded": int(len(sol.excluded_tiles)),
     }
+
+
+#: Every file a grid fit may write (an earlier run's extra files are removed by a new one).
+GRIDFIT_FILES = (
+    "catalog_estimated.parquet",
+    "tiles_estimated.parquet",
+    "delays_synthetic.parquet",
+    "tiles_true.parquet",
+    "catalog_estimated.ecsv",
+    "errors.png",
+    "config.toml",
+    "summary.json",
+)
 
 
 def _write_outputs(out: Path, tables, meta_out, sol, sc, cfg, seed, t_ref_s, summary, t0):
@@ -345,6 +380,9 @@ def _write_outputs(out: Path, tables, meta_out, sol, sc, cfg, seed, t_ref_s, sum
         write_json_atomic(tmp["summary.json"], summary)
         for n in names:
             replace_durably(tmp[n], final[n])
+        # An earlier grid fit's outputs that this one does not write (synthetic tables) go.
+        for n in sorted(set(GRIDFIT_FILES) - set(names)):
+            (out / n).unlink(missing_ok=True)
     finally:
         for p in tmp.values():
             if p.exists():

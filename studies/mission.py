@@ -15,7 +15,6 @@ written too (they are meant for a few observations).
 from __future__ import annotations
 
 import functools
-import hashlib
 import json
 import time
 from pathlib import Path
@@ -26,6 +25,8 @@ import pandas as pd
 from fullsim.mission.config import Config, config_from_dict, dump_config
 from fullsim.mission.delayfile import FLAG_LOCK_LOSS
 from fullsim.mission.io import (
+    MODEL_VERSION,
+    check_out_dir,
     code_version,
     command_line,
     provenance,
@@ -34,8 +35,8 @@ from fullsim.mission.io import (
     write_parquet,
     write_text_atomic,
 )
-from fullsim.mission.schedule import SCHEDULE_FILES
-from studies.runner import TaskSpec, collect, run_tasks
+from fullsim.mission.schedule import SCHEDULE_FILES, read_schedule, schedule_digest
+from studies.runner import TaskSpec, collect, run_lock, run_tasks
 
 __all__ = ["parse_tiles", "run_mission", "mission_task", "tile_starts", "FIDELITIES"]
 
@@ -62,17 +63,6 @@ def parse_tiles(spec: str | None) -> np.ndarray | None:
                 f"--tiles {spec!r}: {part!r} is not a tile id or a range a-b with a <= b"
             ) from None
     return np.unique(np.asarray(out, dtype=np.int64))
-
-
-def _schedule_digest(schedule_dir: Path) -> str:
-    """SHA-256 over the four schedule tables (identifies the schedule a run used)."""
-    h = hashlib.sha256()
-    for name in SCHEDULE_FILES:
-        h.update(name.encode())
-        with open(schedule_dir / name, "rb") as fh:
-            for chunk in iter(lambda: fh.read(1 << 20), b""):
-                h.update(chunk)
-    return h.hexdigest()
 
 
 @functools.lru_cache(maxsize=2)
@@ -199,16 +189,37 @@ def run_mission(
     if batch < 1 or batch > 100_000:
         raise ValueError(f"--batch {batch}: must be between 1 and 100000")
     _check_device(device)
+    t0 = time.perf_counter()
+    sdir, obs_t, digest = _check_inputs(cfg, fidelity, schedule_dir)
+    sel = _select_tiles(obs_t, tiles)
+    out = Path(out_dir)
+    check_out_dir(out, "run", force=overwrite)
+    out.mkdir(parents=True, exist_ok=True)
+    # The lock covers the whole run, the collection and the final writes included.
+    with run_lock(out):
+        return _run_locked(cfg, seed, fidelity, sdir, obs_t, digest, sel, out, device, batch,
+                           diagnostics, scheduler, n_workers, progress, overwrite, t0)  # fmt: skip
+
+
+def _check_inputs(cfg: Config, fidelity: str, schedule_dir) -> tuple[Path, pd.DataFrame, str]:
+    """Everything a worker will read, checked in the driver before any output is made."""
     sdir = Path(schedule_dir)
+    if not sdir.is_dir():
+        raise ValueError(f"--schedule {str(sdir)!r}: not a schedule directory")
     missing = [n for n in SCHEDULE_FILES if not (sdir / n).is_file()]
     if missing:
         raise ValueError(f"--schedule {str(sdir)!r}: missing {', '.join(missing)}")
-    t0 = time.perf_counter()
-    obs_t = read_parquet(sdir / "schedule_true.parquet")
-    sel = _select_tiles(obs_t, tiles)
-    digest = _schedule_digest(sdir)
-    out = Path(out_dir)
-    out.mkdir(parents=True, exist_ok=True)
+    sched = read_schedule(sdir)  # readable, finite, true and a-priori consistent
+    if fidelity == "fast":
+        from fastsim.law import load_law
+
+        load_law(cfg.fastsim.calibration_file or None)
+    return sdir, sched["obs_true"], schedule_digest(sdir)
+
+
+def _run_locked(cfg, seed, fidelity, sdir, obs_t, digest, sel, out, device, batch, diagnostics,
+                scheduler, n_workers, progress, overwrite, t0) -> dict:  # fmt: skip
+    """The body of :func:`run_mission` once its inputs are checked and its folder locked."""
     config_toml = dump_config(cfg)
     config_json = json.dumps(cfg.model_dump(mode="json"), sort_keys=True)
     tasks = [
@@ -232,12 +243,13 @@ def run_mission(
         delays, extra_tables = _run_in_process(cfg, seed, fidelity, sdir, obs_t, tasks, device,
                                                progress)  # fmt: skip
         n_skipped, n_workers_used, threads = 0, 0, 1
+        steps = int(delays["sim_steps"].sum())
     else:
         fingerprint = {
             "fidelity": fidelity,
             "seed": int(seed),
             "schedule_sha256": digest,
-            "code_version": code_version().replace(".dirty", ""),
+            "model_version": MODEL_VERSION,
             "device": device,
         }
         result = run_tasks(
@@ -262,7 +274,12 @@ def run_mission(
             result.n_workers,
             result.threads_per_worker,
         )
-    steps = int(delays.pop("sim_steps").sum())
+        # Throughput counts only the work of this invocation, not parts reused from before.
+        ran = set(result.task_ids_run)
+        rows = [r for t in tasks if t.task_id in ran for r in t.params["obs_ids"]]
+        done = np.isin(delays["obs_id"].to_numpy(), obs_t["obs_id"].to_numpy()[rows])
+        steps = int(delays["sim_steps"].to_numpy()[done].sum())
+    delays = delays.drop(columns="sim_steps")
     delays = delays.sort_values("obs_id", kind="stable").reset_index(drop=True)
     meta = provenance(
         cfg, seed, f"{fidelity}sim", fidelity=fidelity, schedule_sha256=digest, device=device

@@ -82,6 +82,9 @@ from fullsim.mission.io import TMP_SUFFIX, atomic_write
 
 __all__ = [
     "runner_map",
+    "run_lock",
+    "SchedulerError",
+    "connect_scheduler",
     "CONFIG_NAME",
     "MANIFEST_NAME",
     "PARTS_DIR",
@@ -135,6 +138,26 @@ class TaskFailedError(RuntimeError):
     def __init__(self, task: TaskSpec, message: str) -> None:
         super().__init__(message)
         self.task = task
+
+
+#: Where the tracebacks of failed tasks go, inside the run directory.
+ERROR_LOG_NAME = "task_errors.log"
+
+
+def _task_failed(run_dir: str | Path, task: TaskSpec, exc: BaseException) -> TaskFailedError:
+    """A one-line error naming the task and the cause; the traceback goes to the run's log."""
+    import traceback
+
+    log = Path(run_dir) / ERROR_LOG_NAME
+    stamp = time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())
+    with open(log, "a", encoding="utf-8") as f:
+        f.write(f"--- {stamp} task {task.task_id} ({task.kind})\n")
+        f.write("".join(traceback.format_exception(exc)) + "\n")
+    text = str(exc).strip()
+    cause = type(exc).__name__ + (": " + text.splitlines()[0][:300] if text else "")
+    return TaskFailedError(
+        task, f"task {task.task_id} ({task.kind}) failed: {cause} (traceback in {log})"
+    )
 
 
 # --------------------------------------------------------------------------------------------
@@ -288,6 +311,8 @@ class RunResult:
     n_workers, threads_per_worker : int
         Execution resources used (0 workers: in-process; for an external cluster the workers
         the scheduler reported and the torch/BLAS threads per task).
+    task_ids_run : tuple of int
+        The tasks executed by this call (their parts are new).
     """
 
     run_dir: Path
@@ -299,6 +324,7 @@ class RunResult:
     fingerprint_sha256: str
     n_workers: int
     threads_per_worker: int
+    task_ids_run: tuple[int, ...] = ()
 
 
 # --------------------------------------------------------------------------------------------
@@ -466,6 +492,95 @@ class ThreadLimits(WorkerPlugin):
 # Dask clients
 
 
+class SchedulerError(ValueError):
+    """A scheduler address that is malformed, insecure or cannot be reached (one line)."""
+
+
+#: Hosts that never leave this machine.
+LOOPBACK_HOSTS = ("127.0.0.1", "localhost", "::1", "[::1]")
+
+
+def connect_scheduler(
+    address: str,
+    *,
+    tls_ca_file: str | None = None,
+    tls_cert: str | None = None,
+    tls_key: str | None = None,
+    allow_insecure: bool = False,
+    timeout_s: float = 10.0,
+):
+    """A client of an existing Dask scheduler, refusing what would be unsafe.
+
+    Dask messages are pickles: whoever can talk to a scheduler can run code on every worker
+    and, through ``run_on_scheduler``, in the scheduler.  So ``tls://`` needs certificates
+    (the options, or the Dask configuration ``distributed.comm.tls.*``), and plain ``tcp://``
+    is accepted only to a loopback host unless ``allow_insecure`` (``--insecure``).
+
+    Parameters
+    ----------
+    address : str
+        ``tls://HOST:PORT`` or ``tcp://HOST:PORT``.
+    tls_ca_file, tls_cert, tls_key : str, optional
+        The CA that signed the cluster's certificates, this client's certificate and key.
+    allow_insecure : bool
+        Accept plain TCP to a non-loopback host.
+    timeout_s : float
+        How long to try to connect.
+
+    Raises
+    ------
+    SchedulerError
+        Malformed address, plain TCP to another host without ``allow_insecure``, TLS without
+        certificates, or no scheduler reachable within ``timeout_s``.
+    """
+    from distributed import Client
+    from distributed.security import Security
+
+    scheme, sep, rest = str(address).partition("://")
+    host = rest.rsplit(":", 1)[0] if ":" in rest else ""
+    port = rest.rsplit(":", 1)[1] if ":" in rest else ""
+    if not sep or scheme not in ("tcp", "tls") or not host or not port.isdigit():
+        raise SchedulerError(
+            f"--scheduler {address!r}: expected tls://HOST:PORT (or tcp://HOST:PORT on this "
+            "machine), or 'synchronous'"
+        )
+    if not timeout_s > 0:
+        raise SchedulerError(f"scheduler timeout {timeout_s!r}: must be > 0 seconds")
+    if scheme == "tcp" and host not in LOOPBACK_HOSTS and not allow_insecure:
+        raise SchedulerError(
+            f"--scheduler {address}: plain TCP to another host sends unauthenticated pickles "
+            "that run code on the cluster; use tls:// with certificates, or pass --insecure"
+        )
+    security = None
+    if scheme == "tls":
+        if tls_ca_file or tls_cert or tls_key:
+            missing = [n for n, v in (("--tls-ca-file", tls_ca_file), ("--tls-cert", tls_cert),
+                                      ("--tls-key", tls_key)) if not v]  # fmt: skip
+            if missing:
+                raise SchedulerError(f"--scheduler {address}: TLS also needs {', '.join(missing)}")
+            for path in (tls_ca_file, tls_cert, tls_key):
+                if not Path(path).is_file():
+                    raise SchedulerError(f"TLS file {str(path)!r} does not exist")
+            security = Security(
+                tls_ca_file=tls_ca_file, tls_client_cert=tls_cert, tls_client_key=tls_key,
+                require_encryption=True,
+            )  # fmt: skip
+        else:
+            security = Security()
+            if not (security.tls_ca_file and security.tls_client_cert):
+                raise SchedulerError(
+                    f"--scheduler {address}: TLS needs certificates: --tls-ca-file, --tls-cert "
+                    "and --tls-key, or the Dask configuration distributed.comm.tls.*"
+                )
+    try:
+        return Client(address, security=security, timeout=timeout_s, set_as_default=False)
+    except (OSError, TimeoutError, ValueError, TypeError) as exc:
+        raise SchedulerError(
+            f"--scheduler {address}: no scheduler reached within {timeout_s:g} s "
+            f"({type(exc).__name__}: {str(exc).splitlines()[0][:160] if str(exc) else ''})"
+        ) from None
+
+
 @contextlib.contextmanager
 def open_client(
     scheduler: Any = None,
@@ -473,75 +588,47 @@ def open_client(
     n_workers: int | None = None,
     threads_per_worker: int | None = None,
     n_tasks: int | None = None,
+    scratch_dir: str | Path | None = None,
+    http_endpoints: bool = False,
 ) -> Iterator[tuple[Any, int, int]]:
     """A Dask client with the thread limits installed on its workers.
 
     Parameters
     ----------
     scheduler : None, str or distributed.Client
-        None: start an embedded ``LocalCluster`` (worker processes, 127.0.0.1 only, no
-        dashboard) and close it on exit.  A string: the address of an existing scheduler
-        (``"tcp://host:port"``).  A ``Client``: used as is and left open.
+        None: start an embedded ``LocalCluster`` (worker processes, 127.0.0.1 only, TLS with
+        temporary credentials that only this process holds, HTTP endpoints off) and close it
+        on exit.  A string: the address of an existing scheduler, through
+        :func:`connect_scheduler` (TLS certificates from the Dask configuration; plain TCP
+        only on loopback).  A ``Client``: used as is and left open.
     n_workers, threads_per_worker : int or None
         Embedded cluster size, see :func:`cluster_size`; for an existing cluster only
         ``threads_per_worker`` is used (torch/BLAS threads per task, default 1).
     n_tasks : int, optional
         Tasks to run, to cap the default number of embedded workers.
+    scratch_dir : path, optional
+        Where the embedded workers keep their scratch space (a temporary folder inside it,
+        removed at exit); default: a temporary folder of the system, removed at exit.
+    http_endpoints : bool
+        Serve the scheduler's and workers' HTTP routes (dashboard pages, ``/metrics``,
+        ``/proxy``...) on loopback; off by default: they are unauthenticated.
 
     Yields
     ------
     (client, n_workers, threads_per_worker) : tuple
         The client, the number of workers and the torch/BLAS threads per task.
     """
-    import dask
-    from distributed import Client, LocalCluster
+    from distributed import Client
 
     if scheduler is None:
-        w, t = cluster_size(n_workers, threads_per_worker, n_tasks=n_tasks)
-        env = dict(dask.config.get("distributed.nanny.pre-spawn-environ"))
-        env.update({var: t for var in THREAD_ENV_VARS})
-        # Not exported at all for our own workers: glibc then keeps its dynamic thresholds
-        # (the plugin also resets them, for clusters started by others).
-        env.pop("MALLOC_TRIM_THRESHOLD_", None)
-        # The nanny exports the pre-spawn variables into this process before spawning workers;
-        # put the driver's own values back afterwards.
-        saved = {var: os.environ.get(var) for var in env}
-        try:
-            # The statistical profiler samples every thread's stack every 10 ms under the GIL;
-            # nothing reads those profiles here (the dashboard is off).
-            settings = {
-                "distributed.nanny.pre-spawn-environ": env,
-                "distributed.worker.profile.enabled": False,
-            }
-            with dask.config.set(settings):
-                cluster = LocalCluster(
-                    n_workers=w,
-                    threads_per_worker=1,
-                    processes=True,
-                    host="127.0.0.1",
-                    protocol="tcp://",
-                    dashboard_address=None,
-                    worker_dashboard_address=None,
-                    # Without an explicit address the scheduler's HTTP endpoint takes port 8787
-                    # and warns when it is taken; a random loopback port never collides.
-                    scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
-                    silence_logs=logging.WARNING,
-                )
-        finally:
-            for var, value in saved.items():
-                if value is None:
-                    os.environ.pop(var, None)
-                else:
-                    os.environ[var] = value
-        try:
-            client = Client(cluster, set_as_default=False)
+        with _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir,
+                               http_endpoints) as (cluster, security, w, t):  # fmt: skip
+            client = Client(cluster, security=security, set_as_default=False)
             try:
                 client.register_plugin(ThreadLimits(t))
                 yield client, w, t
             finally:
                 client.close()
-        finally:
-            cluster.close()
         return
 
     t = 1 if threads_per_worker is None else int(threads_per_worker)
@@ -553,12 +640,79 @@ def open_client(
         return
     if not isinstance(scheduler, str):
         raise TypeError(f"scheduler must be None, an address string or a Client, got {scheduler!r}")
-    client = Client(scheduler, set_as_default=False)
+    client = connect_scheduler(scheduler)
     try:
         client.register_plugin(ThreadLimits(t))
         yield client, len(client.nthreads()), t
     finally:
         client.close()
+
+
+@contextlib.contextmanager
+def _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir, http_endpoints):
+    """The embedded loopback ``LocalCluster`` with TLS and its scratch folder; closed at exit."""
+    import shutil
+    import tempfile
+
+    import dask
+    from distributed import LocalCluster
+    from distributed.security import Security
+
+    w, t = cluster_size(n_workers, threads_per_worker, n_tasks=n_tasks)
+    env = dict(dask.config.get("distributed.nanny.pre-spawn-environ"))
+    env.update({var: t for var in THREAD_ENV_VARS})
+    # Not exported at all for our own workers: glibc then keeps its dynamic thresholds
+    # (the plugin also resets them, for clusters started by others).
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    if scratch_dir is not None:
+        Path(scratch_dir).mkdir(parents=True, exist_ok=True)
+    scratch = tempfile.mkdtemp(prefix=".dask-scratch-", dir=scratch_dir)
+    # Certificates made for this cluster alone: no other process can attach to it.
+    security = Security.temporary()
+    # The nanny exports the pre-spawn variables into this process before spawning workers;
+    # put the driver's own values back afterwards.
+    saved = {var: os.environ.get(var) for var in env}
+    try:
+        # The statistical profiler samples every thread's stack every 10 ms under the GIL;
+        # nothing reads those profiles here (the dashboard is off).
+        settings: dict[str, Any] = {
+            "distributed.nanny.pre-spawn-environ": env,
+            "distributed.worker.profile.enabled": False,
+            "temporary-directory": scratch,
+        }
+        if not http_endpoints:
+            settings.update({"distributed.scheduler.http.routes": [],
+                             "distributed.worker.http.routes": []})  # fmt: skip
+        with dask.config.set(settings):
+            cluster = LocalCluster(
+                n_workers=w,
+                threads_per_worker=1,
+                processes=True,
+                host="127.0.0.1",
+                protocol="tls://",
+                security=security,
+                local_directory=scratch,
+                dashboard_address=None,
+                worker_dashboard_address=None,
+                # Without an explicit address the scheduler's HTTP endpoint takes port 8787
+                # and warns when it is taken; a random loopback port never collides.
+                scheduler_kwargs={"dashboard": False, "dashboard_address": "127.0.0.1:0"},
+                silence_logs=logging.WARNING,
+            )
+    except BaseException:
+        shutil.rmtree(scratch, ignore_errors=True)
+        raise
+    finally:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+    try:
+        yield cluster, security, w, t
+    finally:
+        cluster.close()
+        shutil.rmtree(scratch, ignore_errors=True)
 
 
 # --------------------------------------------------------------------------------------------
@@ -638,7 +792,8 @@ def _remove_stale(run_dir: Path, keep_ids: set[int]) -> None:
 
 
 @contextlib.contextmanager
-def _run_lock(run_dir: Path) -> Iterator[None]:
+def run_lock(run_dir: Path) -> Iterator[None]:
+    """Hold the directory's lock (one driver at a time); :class:`RunDirError` if it is taken."""
     try:
         import fcntl
     except ImportError:  # pragma: no cover - non-POSIX: no lock
@@ -756,7 +911,7 @@ def run_tasks(
 
     run_dir = Path(run_dir).resolve()
     (run_dir / PARTS_DIR).mkdir(parents=True, exist_ok=True)
-    with _run_lock(run_dir):
+    with run_lock(run_dir):
         old, discarded = _previous_run(run_dir, fp, fp_sha, config_text, overwrite)
         parts, redone, todo = _plan(run_dir, specs, old, discarded, fp_sha)
         cfg_path = run_dir / CONFIG_NAME
@@ -810,6 +965,7 @@ def run_tasks(
         fingerprint_sha256=fp_sha,
         n_workers=w_used,
         threads_per_worker=t_used,
+        task_ids_run=tuple(t.task_id for t in todo),
     )
 
 
@@ -925,9 +1081,7 @@ def _run_in_process(todo, func, payload_base, threads_per_worker, record, bar) -
             try:
                 rec = _execute_task({**payload_base, "task": task.to_json()}, func)
             except Exception as exc:
-                raise TaskFailedError(
-                    task, f"task {task.task_id} ({task.kind}) failed: {exc!r}"
-                ) from exc
+                raise _task_failed(payload_base["run_dir"], task, exc) from exc
             record(rec, task)
             bar.update(1)
     finally:
@@ -943,8 +1097,9 @@ def _run_on_dask(
     from distributed import as_completed
 
     with open_client(
-        scheduler, n_workers=n_workers, threads_per_worker=threads_per_worker, n_tasks=len(todo)
-    ) as (client, w, t):
+        scheduler, n_workers=n_workers, threads_per_worker=threads_per_worker, n_tasks=len(todo),
+        scratch_dir=payload_base["run_dir"],
+    ) as (client, w, t):  # fmt: skip
         run_tag = uuid.uuid4().hex[:12]
         n = len(todo)
         futures = {}
@@ -965,9 +1120,7 @@ def _run_on_dask(
                 try:
                     rec = fut.result()
                 except Exception as exc:
-                    raise TaskFailedError(
-                        task, f"task {task.task_id} ({task.kind}) failed: {exc!r}"
-                    ) from exc
+                    raise _task_failed(payload_base["run_dir"], task, exc) from exc
                 record(rec, task)
                 bar.update(1)
         finally:

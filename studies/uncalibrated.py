@@ -471,7 +471,7 @@ def run_uncalibrated(
     ccfg = cfg.with_overrides(**check["config"]) if check["enabled"] else None
     if scheduler is None and n_workers != 0:
         # One cluster for the whole study: starting one per run costs seconds each.
-        with open_client(None, n_workers=n_workers) as (client, _, _):
+        with open_client(None, n_workers=n_workers, scratch_dir=out_dir) as (client, _, _):
             return _run(
                 cfg, ccfg, out_dir, seed, client, None, progress, o, "embedded LocalCluster"
             )
@@ -487,7 +487,7 @@ class _Sweep:
     """
 
     def __init__(self, cfg, out: Path, seed: int, o: dict, common: dict) -> None:
-        from fullsim.mission.io import code_version
+        from fullsim.mission.io import MODEL_VERSION
 
         self.cfg, self.out, self.o, self.common = cfg, out, o, common
         self.timings: dict[str, float] = {}
@@ -496,7 +496,7 @@ class _Sweep:
         self.fingerprint = {
             "study": "uncalibrated-delay",
             "seed": int(seed),
-            "code_version": code_version().replace(".dirty", ""),
+            "model_version": MODEL_VERSION,
         }
 
     def simulate(self, scale, c, fidelity, sim_seed, sdir, batch):

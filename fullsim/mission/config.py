@@ -26,7 +26,10 @@ class ConfigError(ValueError):
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", frozen=True, validate_default=True)
+    # Every float finite: an inf or NaN in a configuration would reach the delays silently.
+    model_config = ConfigDict(
+        extra="forbid", frozen=True, validate_default=True, allow_inf_nan=False
+    )
 
 
 PosFloat = Annotated[float, Field(gt=0)]
@@ -100,7 +103,8 @@ class SpacecraftSection(_Section):
     vibration_amplitude_m: NonNegFloat = 1e-9
     vibration_fmin_hz: NonNegFloat = 800.0
     vibration_fmax_hz: NonNegFloat = 1200.0
-    roll_sigma_arcsec: NonNegFloat = 0.04
+    # > 0: it weights the attitude fit; a perfect roll estimator is errors.roll = false.
+    roll_sigma_arcsec: PosFloat = 0.04
 
     @model_validator(mode="after")
     def _freq(self) -> SpacecraftSection:

@@ -23,6 +23,7 @@ __all__ = [
     "DELAY_COLUMNS",
     "EXCLUDE_FLAGS",
     "validate_delays",
+    "validate_against_schedule",
     "usable_observations",
 ]
 
@@ -41,6 +42,8 @@ DELAY_COLUMNS = (
     "breg_y_m",
     "breg_z_m",
 )
+# Columns that must be float64 (delays, positions and times need its precision).
+FLOAT64_COLUMNS = ("t_mid_s", "delay_m", "sigma_m", "breg_x_m", "breg_y_m", "breg_z_m")
 # Lock loss (bit 0) and structure closure (bit 1).
 EXCLUDE_FLAGS = FLAG_LOCK_LOSS | FLAG_CLOSURE
 _CATALOG_COLUMNS = (
@@ -90,6 +93,9 @@ def validate_delays(
         v = delays[col].to_numpy()
         if not np.issubdtype(v.dtype, np.number):
             raise ValueError(f"delay table column {col!r} is not numeric (dtype {v.dtype})")
+        if col in FLOAT64_COLUMNS and v.dtype != np.float64:
+            # float32 keeps ~7 digits: a 1 m delay would lose everything below 0.1 µm.
+            raise ValueError(f"delay table column {col!r} is {v.dtype}; it must be float64")
         bad = ~np.isfinite(v.astype(np.float64))
         if bad.any():
             raise ValueError(
@@ -155,3 +161,54 @@ def usable_observations(delays: pd.DataFrame, exclude_flags: int = EXCLUDE_FLAGS
     if "flags" not in delays.columns:
         return np.ones(len(delays), dtype=bool)
     return (delays["flags"].to_numpy(np.int64) & int(exclude_flags)) == 0
+
+
+def validate_against_schedule(
+    delays: pd.DataFrame,
+    schedule: pd.DataFrame,
+    delays_meta: dict | None = None,
+    schedule_sha256: str | None = None,
+) -> None:
+    """Check that a delay table belongs to a schedule; raise on the first mismatch.
+
+    Parameters
+    ----------
+    delays : DataFrame
+        Delay-measurement table.
+    schedule : DataFrame
+        The a-priori (or true) schedule table of the schedule directory.
+    delays_meta : dict, optional
+        The delay file's provenance; its ``schedule_sha256`` (written by every run) must equal
+        ``schedule_sha256`` when both are known.
+    schedule_sha256 : str, optional
+        The schedule directory's digest (:func:`fullsim.mission.schedule.schedule_digest`).
+
+    Raises
+    ------
+    ValueError
+        Another schedule's digest, an ``obs_id`` not in the schedule, or a row whose tile,
+        star or mid-time differs from the schedule's; one line naming the first such row.
+    """
+    recorded = (delays_meta or {}).get("schedule_sha256")
+    if recorded and schedule_sha256 and recorded != schedule_sha256:
+        raise ValueError(
+            f"the delay file was made from schedule {recorded[:16]}..., not from this one "
+            f"({schedule_sha256[:16]}...)"
+        )
+    pos = pd.Index(schedule["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
+    if (pos < 0).any():
+        first = int(np.flatnonzero(pos < 0)[0])
+        raise ValueError(
+            f"delay table row {first}: obs_id {int(delays['obs_id'].iloc[first])} is not in the "
+            f"schedule (obs_id {int(schedule['obs_id'].min())}..{int(schedule['obs_id'].max())})"
+        )
+    for col, tol in (("tile_id", 0), ("star_id", 0), ("t_mid_s", 1e-6)):
+        mine = delays[col].to_numpy()
+        theirs = schedule[col].to_numpy()[pos]
+        bad = np.abs(mine.astype(np.float64) - theirs.astype(np.float64)) > tol
+        if bad.any():
+            first = int(np.flatnonzero(bad)[0])
+            raise ValueError(
+                f"delay table row {first} (obs_id {int(delays['obs_id'].iloc[first])}): "
+                f"{col} = {mine[first]} but the schedule has {theirs[first]}"
+            )

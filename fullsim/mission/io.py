@@ -11,9 +11,9 @@ byte-identical files; creation times go into ``summary.json``.
 from __future__ import annotations
 
 import contextlib
+import functools
 import json
 import os
-import subprocess
 import sys
 import uuid
 from collections.abc import Callable
@@ -28,6 +28,10 @@ import pyarrow.parquet as pq
 from fullsim.mission.config import Config, dump_config
 
 __all__ = [
+    "OUTPUT_MARKERS",
+    "output_kind",
+    "check_out_dir",
+    "MODEL_VERSION",
     "code_version",
     "provenance",
     "write_parquet",
@@ -45,28 +49,55 @@ __all__ = [
 _META_KEY = b"simsim"
 
 
+#: The version of the numbers: bump it whenever the delays, solutions or study figures that a
+#: given configuration and seed produce would change (a new model, a different random stream,
+#: a changed algorithm).  Resumable runs are keyed by it, not by the commit, so a commit that
+#: changes no number (docs, refactoring) leaves a long run resumable.
+#: ``tests/architecture/test_model_version.py`` fails when the test configuration's delays
+#: change while this stays the same.
+MODEL_VERSION = "2026.12.1"
+
+
+@functools.lru_cache(maxsize=1)
 def code_version() -> str:
-    """Package version plus the git commit of the source tree when it is a checkout."""
+    """Package version plus the git commit of the source tree when it is a checkout.
+
+    The commit is read from the checkout's files (``.git/HEAD``, the ref it names or
+    ``packed-refs``): no ``git`` process runs, so nothing is written to the checkout (``git
+    status`` would take its index lock).  Uncommitted changes are not detected; what decides
+    whether a run resumes is :data:`MODEL_VERSION`.
+    """
     try:
         version = metadata.version("simsim")
     except metadata.PackageNotFoundError:
         version = "0+unknown"
-    root = Path(__file__).resolve().parents[2]
+    commit = _git_commit(Path(__file__).resolve().parents[2] / ".git")
+    return version + (f"+g{commit[:12]}" if commit else "")
 
-    def git(*args: str) -> str:
-        return subprocess.run(
-            ["git", "-C", str(root), *args], capture_output=True, text=True, timeout=5,
-            check=False,
-        ).stdout.strip()  # fmt: skip
 
+def _git_commit(git_dir: Path) -> str:
+    """The commit a checkout's HEAD names, from its files ("" if not a plain checkout)."""
     try:
-        commit = git("rev-parse", "--short=12", "HEAD")
-        dirty = git("status", "--porcelain", "--untracked-files=no")
-    except (OSError, subprocess.SubprocessError):
-        commit, dirty = "", ""
-    if commit:
-        version += f"+g{commit}" + (".dirty" if dirty else "")
-    return version
+        if git_dir.is_file():  # a worktree: ".git" holds "gitdir: PATH"
+            git_dir = Path(git_dir.read_text().split(":", 1)[1].strip())
+        head = (git_dir / "HEAD").read_text().strip()
+        if not head.startswith("ref:"):
+            return head
+        ref = head.split(":", 1)[1].strip()
+        common = git_dir
+        if (git_dir / "commondir").is_file():
+            common = (git_dir / (git_dir / "commondir").read_text().strip()).resolve()
+        for base in (git_dir, common):
+            if (base / ref).is_file():
+                return (base / ref).read_text().strip()
+        packed = common / "packed-refs"
+        if packed.is_file():
+            for line in packed.read_text().splitlines():
+                if line.endswith(" " + ref):
+                    return line.split()[0]
+    except (OSError, IndexError):
+        pass
+    return ""
 
 
 def provenance(cfg: Config, seed: int, stage: str, **extra: Any) -> dict[str, Any]:
@@ -87,6 +118,7 @@ def provenance(cfg: Config, seed: int, stage: str, **extra: Any) -> dict[str, An
         "stage": stage,
         "seed": int(seed),
         "code_version": code_version(),
+        "model_version": MODEL_VERSION,
         "config_toml": dump_config(cfg),
     }
     rec.update(extra)
@@ -183,3 +215,40 @@ def write_json_atomic(path: str | Path, obj: Any) -> Path:
 def command_line() -> str:
     """The command line of this process, for summaries."""
     return " ".join([Path(sys.argv[0]).name, *sys.argv[1:]])
+
+
+#: What marks a folder as holding each command's outputs (a file or folder it always writes).
+OUTPUT_MARKERS: dict[str, tuple[str, ...]] = {
+    "schedule": ("schedule_true.parquet", "schedule_apriori.parquet"),
+    "run": ("delays.parquet", "run"),
+    "gridfit": ("catalog_estimated.parquet", "tiles_estimated.parquet"),
+    "study": ("results.parquet",),
+    "demo": ("fastsim", "feedforward"),
+}
+
+
+def output_kind(path: str | Path) -> tuple[str, str] | None:
+    """Which command's outputs a folder holds, and the file that says so (None: none)."""
+    p = Path(path)
+    for kind, markers in OUTPUT_MARKERS.items():
+        for m in markers:
+            if (p / m).exists():
+                return kind, m
+    return None
+
+
+def check_out_dir(out: str | Path, kind: str, force: bool = False) -> None:
+    """Refuse an output folder that is a file, or that holds another command's outputs.
+
+    A folder of the same kind is accepted (a run resumes in its own folder; a grid fit replaces
+    its earlier outputs); another kind's folder only with ``force`` (``--force``).
+    """
+    p = Path(out)
+    if p.exists() and not p.is_dir():
+        raise ValueError(f"--out {str(p)!r} is a file, not a folder")
+    found = output_kind(p) if p.is_dir() else None
+    if found is not None and found[0] != kind and not force:
+        raise ValueError(
+            f"--out {str(p)!r} holds the outputs of a {found[0]} ({found[1]}); choose another "
+            "folder, or pass --force to write into it"
+        )

@@ -426,14 +426,30 @@ def write_schedule_dir(sched: Schedule, cfg: Config, out_dir, seed: int, **summa
     return summary
 
 
-def read_schedule(sched_dir):
+def read_schedule(sched_dir, validate: bool = True):
     """Read a schedule directory written by ``simsim schedule``.
+
+    Parameters
+    ----------
+    sched_dir : path
+        The directory.
+    validate : bool
+        Refuse tables that are unreadable, lack their provenance or hold NaN or infinite
+        numbers (:func:`validate_schedule`).
 
     Returns
     -------
     dict
         ``catalog_true``, ``catalog_apriori``, ``obs_true``, ``obs_apriori`` DataFrames and
         ``meta`` (the provenance of ``schedule_apriori.parquet``).
+
+    Raises
+    ------
+    FileNotFoundError
+        A table is missing.
+    ValueError
+        A table is not a readable SIMsim Parquet table, or (``validate``) holds non-finite
+        values; the message names the file and the column.
     """
     from pathlib import Path
 
@@ -443,8 +459,45 @@ def read_schedule(sched_dir):
     missing = [n for n in SCHEDULE_FILES if not (d / n).is_file()]
     if missing:
         raise FileNotFoundError(f"schedule directory {str(d)!r} lacks {', '.join(missing)}")
-    out = {
-        n.split(".")[0].replace("schedule_", "obs_"): read_parquet(d / n) for n in SCHEDULE_FILES
-    }
+    out = {}
+    for n in SCHEDULE_FILES:
+        try:
+            out[n.split(".")[0].replace("schedule_", "obs_")] = read_parquet(d / n)
+        except Exception as exc:  # pyarrow raises several types for a damaged file
+            raise ValueError(f"{d / n}: not a readable Parquet table ({exc})") from None
     out["meta"] = read_provenance(d / "schedule_apriori.parquet")
+    if validate:
+        validate_schedule(out, str(d))
     return out
+
+
+def validate_schedule(sched: dict, where: str = "schedule") -> None:
+    """Refuse schedule tables with NaN or infinite numbers, or true and a-priori tables that
+    do not list the same observations (``ValueError`` naming the table and column)."""
+    for name in ("catalog_true", "catalog_apriori", "obs_true", "obs_apriori"):
+        df = sched[name]
+        for col in df.columns:
+            v = df[col].to_numpy()
+            if np.issubdtype(v.dtype, np.floating) and not np.isfinite(v).all():
+                n = int((~np.isfinite(v)).sum())
+                raise ValueError(f"{where}: {name}.{col} has {n} NaN or infinite value(s)")
+    if not np.array_equal(sched["obs_true"]["obs_id"], sched["obs_apriori"]["obs_id"]):
+        raise ValueError(f"{where}: the true and a-priori schedules list different observations")
+
+
+def schedule_digest(sched_dir) -> str:
+    """SHA-256 over the four schedule tables' bytes: the identity of a schedule.
+
+    Runs record it in the delay file's provenance (``schedule_sha256``); the grid fit refuses
+    a delay file whose schedule is not the one it is given.
+    """
+    import hashlib
+    from pathlib import Path
+
+    h = hashlib.sha256()
+    for name in SCHEDULE_FILES:
+        h.update(name.encode())
+        with open(Path(sched_dir) / name, "rb") as fh:
+            for chunk in iter(lambda: fh.read(1 << 20), b""):
+                h.update(chunk)
+    return h.hexdigest()
