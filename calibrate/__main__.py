@@ -12,7 +12,7 @@ import argparse
 import sys
 from pathlib import Path
 
-from calibrate.core import run_calibration, summary_line
+from calibrate.core import check_calibration_options, run_calibration, summary_line
 from fullsim.mission.config import ConfigError, load_config
 from fullsim.mission.io import code_version, command_line
 
@@ -33,7 +33,7 @@ def main(argv: list[str] | None = None) -> int:
         cfg = load_config(args.config)
         if args.seed is not None:
             cfg = cfg.with_overrides(run={"seed": args.seed})
-        mags = [float(x) for x in args.mags.split(",") if x.strip()]
+        mags = check_calibration_options(args.mags, args.n_per_mag, args.batch)
     except (ConfigError, ValueError) as exc:
         print(f"error: {exc}", file=sys.stderr)
         return 2

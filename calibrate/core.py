@@ -239,6 +239,35 @@ def fit_law(points: pd.DataFrame) -> dict:
     }
 
 
+def check_calibration_options(magnitudes, n_per_mag: int, batch: int) -> list[float]:
+    """The calibration's magnitudes as floats; ``ValueError`` (one line) for bad options.
+
+    ``magnitudes``: a sequence or a comma-separated string; at least two distinct finite values
+    within [0, 25].  ``n_per_mag`` and ``batch``: 1 to 100 000.
+    """
+    import math
+
+    try:
+        if isinstance(magnitudes, str):
+            magnitudes = [x for x in magnitudes.split(",") if x.strip()]
+        mags = [float(m) for m in magnitudes]
+    except (TypeError, ValueError):
+        raise ValueError(
+            f"--mags {magnitudes!r}: expected comma-separated magnitudes, e.g. 7,8,9,10,11,12"
+        ) from None
+    if (
+        len(set(mags)) < 2
+        or not all(math.isfinite(m) for m in mags)
+        or min(mags) < 0
+        or max(mags) > 25
+    ):
+        raise ValueError(f"--mags {mags}: need at least two distinct magnitudes within [0, 25]")
+    for name, v in (("--n-per-mag", n_per_mag), ("--batch", batch)):
+        if not isinstance(v, int) or not 1 <= v <= 100_000:
+            raise ValueError(f"{name} {v!r}: must be an integer from 1 to 100000")
+    return mags
+
+
 def run_calibration(
     cfg: Config,
     seed: int,
@@ -286,11 +315,7 @@ def run_calibration(
     from fullsim.mission.io import write_json_atomic
     from fullsim.mission.schedule import make_schedule
 
-    mags = [float(m) for m in magnitudes]
-    if len(mags) < 2 or min(mags) < 0 or max(mags) > 25:
-        raise ValueError(f"--mags {mags}: need at least two magnitudes within [0, 25]")
-    if n_per_mag < 1:
-        raise ValueError(f"--n-per-mag {n_per_mag}: must be at least 1")
+    mags = check_calibration_options(magnitudes, n_per_mag, batch)
     t0 = time.perf_counter()
     # Only a few tiles' geometry is needed: a small schedule keeps the workers' set-up short.
     ccfg = calibration_config(cfg)

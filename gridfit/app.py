@@ -136,6 +136,7 @@ def run_gridfit(
     seed: int | None = None,
     baseline_length: str | None = None,
     progress: bool = True,
+    force: bool = False,
 ) -> dict:
     """Run the grid fit on a schedule directory and write its outputs.
 
@@ -160,6 +161,8 @@ def run_gridfit(
         Overrides ``gridfit.baseline_length``.
     progress : bool
         tqdm progress bars.
+    force : bool
+        Write into a folder that holds another command's outputs.
 
     Returns
     -------
@@ -175,8 +178,9 @@ def run_gridfit(
     from fullsim.mission.io import provenance
 
     t0 = time.perf_counter()
-    sched, cfg, seed, t_ref_s = _inputs(out_dir, schedule_dir, synthetic_sigma_nm, delays_path,
-                                        config, seed, baseline_length)  # fmt: skip
+    check_out_dir(out_dir, "gridfit", force)
+    sched, cfg, seed, t_ref_s = _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config,
+                                        seed, baseline_length)  # fmt: skip
     tiles_true = None
     delays_meta = digest = None
     if delays_path is not None:
@@ -256,13 +260,11 @@ def fit_schedule(
     return sol, cat, sc
 
 
-def _inputs(out_dir, schedule_dir, synthetic_sigma_nm, delays_path, config, seed,
-            baseline_length):  # fmt: skip
+def _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config, seed, baseline_length):
     """Validate the arguments; read the schedule; resolve the configuration and the seed."""
     from fullsim.mission.schedule import read_schedule
 
     sdir = Path(schedule_dir)
-    check_out_dir(out_dir, "gridfit")
     if (delays_path is None) == (synthetic_sigma_nm is None):
         raise ValueError("give exactly one of a delay file (--delays) and --synthetic-sigma-nm")
     if synthetic_sigma_nm is not None and not synthetic_sigma_nm > 0:

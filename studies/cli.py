@@ -6,6 +6,7 @@ work, and prints where its outputs went.  Invalid input exits with status 2 and 
 
 from __future__ import annotations
 
+import contextlib
 import sys
 import time
 from pathlib import Path
@@ -26,6 +27,80 @@ OutOpt = Annotated[Path, typer.Option("--out", help="Output directory.")]
 SeedOpt = Annotated[
     int | None, typer.Option("--seed", help="Run seed (default: run.seed of the config).")
 ]
+
+
+SchedulerOpt = Annotated[
+    str | None,
+    typer.Option(
+        "--scheduler",
+        help="Dask scheduler: tls://HOST:PORT (certificates below or in the Dask config), "
+        "tcp://127.0.0.1:PORT on this machine, or 'synchronous' (in-process). Default: an "
+        "embedded loopback cluster on TLS with temporary credentials.",
+    ),
+]
+TlsCaOpt = Annotated[Path | None, typer.Option("--tls-ca-file", help="CA of the cluster (TLS).")]
+TlsCertOpt = Annotated[Path | None, typer.Option("--tls-cert", help="Client certificate (TLS).")]
+TlsKeyOpt = Annotated[Path | None, typer.Option("--tls-key", help="Client key (TLS).")]
+InsecureOpt = Annotated[
+    bool,
+    typer.Option(
+        "--insecure",
+        help="Allow plain tcp:// to another host (Dask messages are pickles: anyone on the "
+        "path can run code on the cluster).",
+    ),
+]
+TimeoutOpt = Annotated[
+    float, typer.Option("--scheduler-timeout", help="Seconds to reach --scheduler.")
+]
+WorkersOpt = Annotated[
+    int | None,
+    typer.Option("--workers", help="Workers of the embedded cluster (0: in-process)."),
+]
+ForceOpt = Annotated[
+    bool,
+    typer.Option("--force", help="Write into a folder holding other outputs or another run."),
+]
+
+
+@contextlib.contextmanager
+def cluster(scheduler, tls_ca_file=None, tls_cert=None, tls_key=None, insecure=False,
+            timeout_s=10.0, workers=None):  # fmt: skip
+    """What to pass as ``scheduler``: None (embedded), "synchronous", or a connected Client.
+
+    The scheduler is reached (or refused) here, in the driver, before any output is made; the
+    worker count of the embedded cluster is checked too.  Closed at exit.
+    """
+    from studies.runner import SchedulerError, cluster_size, connect_scheduler
+
+    if workers is not None and workers != 0:
+        try:
+            cluster_size(workers, 1)
+        except ValueError as exc:
+            fail(f"--workers {workers}: {exc}")
+    if workers is not None and workers < 0:
+        fail(f"--workers {workers}: must be >= 0 (0 runs in-process)")
+    if scheduler in (None, "synchronous"):
+        yield scheduler
+        return
+    try:
+        client = connect_scheduler(
+            scheduler, tls_ca_file=tls_ca_file and str(tls_ca_file),
+            tls_cert=tls_cert and str(tls_cert), tls_key=tls_key and str(tls_key),
+            allow_insecure=insecure, timeout_s=timeout_s,
+        )  # fmt: skip
+    except SchedulerError as exc:
+        fail(str(exc))
+    try:
+        yield client
+    finally:
+        client.close()
+
+
+def run_errors() -> tuple[type[BaseException], ...]:
+    """The errors a command reports as one line (exit 2): bad input, a busy folder, a task."""
+    from studies.runner import RunDirError, TaskFailedError
+
+    return (ValueError, ConfigError, RunDirError, TaskFailedError, FileNotFoundError)
 
 
 @app.callback()
@@ -51,13 +126,19 @@ def resolve(config: Path | None, seed: int | None) -> tuple[Config, int]:
 
 
 @app.command()
-def schedule(config: ConfigOpt = None, out: OutOpt = Path("out/schedule"), seed: SeedOpt = None):
+def schedule(
+    config: ConfigOpt = None,
+    out: OutOpt = Path("out/schedule"),
+    seed: SeedOpt = None,
+    force: ForceOpt = False,
+):
     """Generate the catalogs and the observing schedule (model §2-3)."""
-    from fullsim.mission.io import command_line
+    from fullsim.mission.io import check_out_dir, command_line
     from studies.common import make_schedule_dir
 
     cfg, seed = resolve(config, seed)
     try:
+        check_out_dir(out, "schedule", force)
         _, summary = make_schedule_dir(
             cfg, seed, out, command=command_line(),
             created=time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
@@ -93,42 +174,38 @@ def run(
     diagnostics: Annotated[
         bool, typer.Option("--diagnostics", help="Also write readouts/closure/fringes tables.")
     ] = False,
-    scheduler: Annotated[
-        str | None,
-        typer.Option("--scheduler", help="Dask scheduler address, or 'synchronous'."),
-    ] = None,
-    workers: Annotated[
-        int | None, typer.Option("--workers", help="Workers of the embedded cluster.")
-    ] = None,
+    scheduler: SchedulerOpt = None,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
+    insecure: InsecureOpt = False,
+    scheduler_timeout: TimeoutOpt = 10.0,
+    workers: WorkersOpt = None,
     force: Annotated[
-        bool, typer.Option("--force", help="Discard an earlier run with another config/seed.")
+        bool,
+        typer.Option("--force", help="Discard an earlier run with another config/seed, or "
+                     "write into a folder holding other outputs."),
     ] = False,
-):
+):  # fmt: skip
     """Run the scheduled observations through a simulator; write delays.parquet (model §11)."""
     from studies.mission import parse_tiles, run_mission
-    from studies.runner import RunDirError
 
     if config is None and (schedule / "config.toml").is_file():
         config = schedule / "config.toml"
     cfg, seed = resolve(config, seed)
     try:
         sel = parse_tiles(tiles)
-        s = run_mission(
-            cfg,
-            seed,
-            fidelity,
-            schedule,
-            out,
-            tiles=sel,
-            device=device,
-            batch=batch,
-            diagnostics=diagnostics,
-            scheduler=scheduler,
-            n_workers=workers,
-            overwrite=force,
-        )
-    except (ValueError, RunDirError) as exc:
+    except ValueError as exc:
         fail(str(exc))
+    with cluster(scheduler, tls_ca_file, tls_cert, tls_key, insecure, scheduler_timeout,
+                 workers) as sched:  # fmt: skip
+        try:
+            s = run_mission(
+                cfg, seed, fidelity, schedule, out, tiles=sel, device=device, batch=batch,
+                diagnostics=diagnostics, scheduler=sched, n_workers=workers, overwrite=force,
+            )  # fmt: skip
+        except run_errors() as exc:
+            fail(str(exc))
     rate = (
         f"{s['obs_ms_per_s']:.0f} observation-ms/s"
         if fidelity == "full"
@@ -160,6 +237,7 @@ def gridfit(
         str | None,
         typer.Option("--baseline-length", help="fixed (default), global, per_tile (diagnostic)."),
     ] = None,
+    force: ForceOpt = False,
 ):
     """Global grid solution of a delay file, scored against the truth (model §13)."""
     from gridfit.app import run_gridfit
@@ -169,9 +247,9 @@ def gridfit(
     try:
         s = run_gridfit(
             out, schedule, delays_path=delays, synthetic_sigma_nm=synthetic_sigma_nm,
-            config=config, seed=seed, baseline_length=baseline_length,
+            config=config, seed=seed, baseline_length=baseline_length, force=force,
         )  # fmt: skip
-    except (ValueError, FileNotFoundError) as exc:
+    except run_errors() as exc:
         fail(str(exc))
     typer.echo(
         f"gridfit: {s['n_stars']} stars, {s['n_tiles']} tiles, {s['n_observations']} "
@@ -189,17 +267,31 @@ def demo(
     config: ConfigOpt = Path("configs/demo.toml"),
     out: OutOpt = Path("runs/demo"),
     seed: SeedOpt = None,
-    workers: Annotated[int | None, typer.Option("--workers")] = None,
+    workers: WorkersOpt = None,
+    force: ForceOpt = False,
 ):
     """The end-to-end demo: schedule → fastsim → gridfit → score, plus one fullsim
     observation's feed-forward diagnostics."""
+    from fullsim.mission.io import check_out_dir
+
+    cfg, seed = resolve(config, seed)
+    with cluster(None, workers=workers):
+        pass
+    try:
+        check_out_dir(out, "demo", force)
+        _demo(cfg, seed, out, workers)
+    except run_errors() as exc:
+        fail(str(exc))
+
+
+def _demo(cfg: Config, seed: int, out: Path, workers: int | None) -> dict:
+    """The demo's four steps and its report (inputs already checked)."""
     from fullsim.mission.io import command_line, write_json_atomic
     from gridfit.app import run_gridfit
     from studies.common import make_schedule_dir
     from studies.mission import run_mission
     from studies.registry import run_study
 
-    cfg, seed = resolve(config, seed)
     t0 = time.perf_counter()
     sched_dir, fast_dir, fit_dir, ff_dir = (out / n for n in ("schedule", "fastsim", "gridfit",
                                                               "feedforward"))  # fmt: skip
@@ -241,6 +333,7 @@ def demo(
         + "".join(f", {p}" for p in ff.get("outputs", {}).values() if str(p).endswith(".png"))
         + f"\nsummary: {out / 'summary.json'}; total {wall:.0f} s"
     )
+    return summary
 
 
 @app.command()
@@ -255,22 +348,30 @@ def study(
     ] = None,
     out: OutOpt = Path("out/study"),
     seed: SeedOpt = None,
-    scheduler: Annotated[
-        str | None, typer.Option("--scheduler", help="Dask scheduler address, or 'synchronous'.")
-    ] = None,
-    workers: Annotated[
-        int | None, typer.Option("--workers", help="Workers of the embedded cluster.")
-    ] = None,
+    scheduler: SchedulerOpt = None,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
+    insecure: InsecureOpt = False,
+    scheduler_timeout: TimeoutOpt = 10.0,
+    workers: WorkersOpt = None,
+    force: ForceOpt = False,
 ):
     """Run a study of model §15: results table (Parquet + CSV), summary.json and plots."""
+    from fullsim.mission.io import check_out_dir
     from studies.registry import run_study
-    from studies.runner import RunDirError
 
     t0 = time.perf_counter()
     try:
-        s = run_study(name, config, out, seed=seed, scheduler=scheduler, n_workers=workers)
-    except (ValueError, ConfigError, RunDirError) as exc:
+        check_out_dir(out, "study", force)
+    except ValueError as exc:
         fail(str(exc))
+    with cluster(scheduler, tls_ca_file, tls_cert, tls_key, insecure, scheduler_timeout,
+                 workers) as sched:  # fmt: skip
+        try:
+            s = run_study(name, config, out, seed=seed, scheduler=sched, n_workers=workers)
+        except run_errors() as exc:
+            fail(str(exc))
     keys = [k for k in ("sigma0_uas", "sigma0_err_uas", "sigma_k_pm", "sigma_k_err_pm") if k in s]
     head = ", ".join(f"{k} = {s[k]:.4g}" for k in keys)
     typer.echo(
@@ -290,8 +391,13 @@ def calibrate(
     mags: Annotated[str, typer.Option("--mags", help="Science magnitudes.")] = "7,8,9,10,11,12",
     n_per_mag: Annotated[int, typer.Option("--n-per-mag", help="Observations each.")] = 8,
     batch: Annotated[int, typer.Option("--batch", help="Observations per task.")] = 8,
-    scheduler: Annotated[str | None, typer.Option("--scheduler")] = None,
-    workers: Annotated[int | None, typer.Option("--workers")] = None,
+    scheduler: SchedulerOpt = None,
+    tls_ca_file: TlsCaOpt = None,
+    tls_cert: TlsCertOpt = None,
+    tls_key: TlsKeyOpt = None,
+    insecure: InsecureOpt = False,
+    scheduler_timeout: TimeoutOpt = 10.0,
+    workers: WorkersOpt = None,
     show: Annotated[
         bool, typer.Option("--show", help="Print the calibration in use as JSON and exit.")
     ] = False,
@@ -314,28 +420,32 @@ def calibrate(
         shown["file"] = str(file or DEFAULT_CALIBRATION)
         typer.echo(_json.dumps(shown, indent=2))
         return
-    from calibrate.core import run_calibration, summary_line
-    from fullsim.mission.io import code_version, command_line
+    from calibrate.core import check_calibration_options, run_calibration, summary_line
+    from fullsim.mission.io import MODEL_VERSION, code_version, command_line
     from studies.runner import runner_map
 
     cfg, seed = resolve(config, seed)
-    try:
-        mag_list = [float(x) for x in mags.split(",") if x.strip()]
-    except ValueError:
-        fail(f"--mags {mags!r}: expected comma-separated magnitudes, e.g. 7,8,9,10,11,12")
     out = out or Path("out/calibration/white_light_calibration.json")
-    out.parent.mkdir(parents=True, exist_ok=True)
-    run_dir = out.with_suffix(".run")
-    fp = {"seed": seed, "stage": "calibrate", "mags": mag_list, "n_per_mag": n_per_mag}
     try:
-        rec = run_calibration(
-            cfg, seed, out, magnitudes=mag_list, n_per_mag=n_per_mag, batch=batch,
-            map_tasks=runner_map(run_dir, fp, scheduler, workers, "calibration batches"),
-            command=command_line(), plot_path=out.with_suffix(".png"),
-            code_version=code_version(),
-        )  # fmt: skip
+        mag_list = check_calibration_options(mags, n_per_mag, batch)
+        if out.is_dir():
+            raise ValueError(f"--out {str(out)!r} is a folder; give the calibration file's path")
     except ValueError as exc:
         fail(str(exc))
+    run_dir = out.with_suffix(".run")
+    fp = {"seed": seed, "stage": "calibrate", "mags": mag_list, "n_per_mag": n_per_mag,
+          "model_version": MODEL_VERSION}  # fmt: skip
+    with cluster(scheduler, tls_ca_file, tls_cert, tls_key, insecure, scheduler_timeout,
+                 workers) as sched:  # fmt: skip
+        try:
+            rec = run_calibration(
+                cfg, seed, out, magnitudes=mag_list, n_per_mag=n_per_mag, batch=batch,
+                map_tasks=runner_map(run_dir, fp, sched, workers, "calibration batches"),
+                command=command_line(), plot_path=out.with_suffix(".png"),
+                code_version=code_version(),
+            )  # fmt: skip
+        except run_errors() as exc:
+            fail(str(exc))
     typer.echo(summary_line(rec, out))
 
 

@@ -125,6 +125,8 @@ def check_options(
             f"{', '.join(sorted(defaults))}"
         )
     out: dict[str, Any] = {}
+    for key, value in options.items():
+        _refuse_non_finite(f"{study}: option {key}", value)
     for key, default in defaults.items():
         value = options.get(key, default)
         if isinstance(default, dict) and default:
@@ -134,6 +136,20 @@ def check_options(
         else:
             out[key] = value
     return out
+
+
+def _refuse_non_finite(where: str, value: Any) -> None:
+    """Every number of a study option (nested lists and tables too) is finite, or refused."""
+    if isinstance(value, float) and not math.isfinite(value):
+        raise ValueError(f"study {where} = {value!r}: every value must be a finite number")
+    if isinstance(value, Mapping):
+        for k, v in value.items():
+            _refuse_non_finite(f"{where}.{k}", v)
+    elif isinstance(value, (list, tuple)):
+        for i, v in enumerate(value):
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"study {where}[{i}] = {v!r}: every value must be a finite number")
+            _refuse_non_finite(f"{where}[{i}]", v)
 
 
 def json_clean(obj: Any) -> Any:

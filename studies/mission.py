@@ -43,25 +43,27 @@ __all__ = ["parse_tiles", "run_mission", "mission_task", "tile_starts", "FIDELIT
 FIDELITIES = ("full", "fast")
 
 
+#: Largest tile selection (and tile id) ``--tiles`` accepts; the nominal mission has 27 000.
+MAX_TILES = 10_000_000
+
+
 def parse_tiles(spec: str | None) -> np.ndarray | None:
     """Parse a tile selection such as ``"0-9,15,20-22"`` into sorted unique tile ids."""
     if spec is None or spec.strip() == "":
         return None
+    too_many = f"--tiles {spec!r}: at most {MAX_TILES} tiles, with ids below {MAX_TILES}"
     out: list[int] = []
     for part in spec.split(","):
         part = part.strip()
         try:
-            if "-" in part:
-                a, b = (int(x) for x in part.split("-", 1))
-                if b < a:
-                    raise ValueError
-                out.extend(range(a, b + 1))
-            else:
-                out.append(int(part))
+            a, b = (int(x) for x in part.split("-", 1)) if "-" in part else (int(part),) * 2
         except ValueError:
-            raise ValueError(
-                f"--tiles {spec!r}: {part!r} is not a tile id or a range a-b with a <= b"
-            ) from None
+            a, b = 0, -1
+        if b < a or a < 0:
+            raise ValueError(f"--tiles {spec!r}: {part!r} is not a tile id or a range a-b, a <= b")
+        if b >= MAX_TILES or len(out) + (b - a + 1) > MAX_TILES:
+            raise ValueError(too_many)  # refused before a range of billions is built
+        out.extend(range(a, b + 1))
     return np.unique(np.asarray(out, dtype=np.int64))
 
 

@@ -82,6 +82,8 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(
                 f"study option cases: readout_ms = {c['readout_ms']!r}: an integer >= 1"
             )
+        if not (isinstance(c["mag"], (int, float)) and 0 <= c["mag"] <= 25):
+            raise ValueError(f"study option cases: mag = {c['mag']!r}: a magnitude in [0, 25]")
         cases.append({"mag": float(c["mag"]), "readout_ms": int(c["readout_ms"])})
     if not cases:
         raise ValueError("study option cases: at least one case")

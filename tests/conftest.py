@@ -72,13 +72,14 @@ def external_scheduler(tmp_path_factory):
     as separate processes bound to 127.0.0.1 (module scope: each test module gets fresh ones).
 
     The worker imports the project from this checkout and the runner's test task functions
-    (tests/runner_tasks.py) by name, so both directories go on its PYTHONPATH.
+    (tests.runner_tasks) by name, so the repository root goes on its PYTHONPATH (not tests/,
+    whose subpackages are named after the packages they test).
     """
     d = tmp_path_factory.mktemp("dask")
     sched_file = d / "scheduler.json"
     dask_cli = str(VENV_BIN / "dask")
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), str(ROOT)])
+    env["PYTHONPATH"] = str(ROOT)
     common = dict(env=env, cwd=d, start_new_session=True, stdout=subprocess.DEVNULL)
     procs = []
     try:

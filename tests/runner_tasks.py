@@ -1,7 +1,8 @@
-"""Task functions for tests/test_runner.py (a module of its own so Dask workers import it by name).
+"""Task functions for tests/studies/test_runner.py (a module of its own, so that Dask workers
+import it by name as ``tests.runner_tasks``).
 
-Also a small driver, ``python -c "import runner_tasks; runner_tasks.main()" ARGS``, that the
-kill-and-resume test starts as a subprocess and SIGKILLs part-way.
+Also a small driver, ``python -c "from tests import runner_tasks; runner_tasks.main()" ARGS``,
+that the kill-and-resume test starts as a subprocess and SIGKILLs part-way.
 """
 
 from __future__ import annotations

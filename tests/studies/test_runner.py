@@ -25,16 +25,10 @@ import pandas as pd
 import psutil
 import pytest
 
-TESTS_DIR = Path(__file__).resolve().parents[1]
-REPO_DIR = TESTS_DIR.parent
-# The task functions live in a module of their own so that worker processes import it by name.
-if str(TESTS_DIR) not in sys.path:
-    sys.path.insert(0, str(TESTS_DIR))
-
-import runner_tasks as rt  # noqa: E402
-
-from studies import runner  # noqa: E402
-from studies.runner import (  # noqa: E402
+# The task functions live in a module of their own (tests.runner_tasks) so that worker
+# processes import it by name, with the repository root on their path.
+from studies import runner
+from studies.runner import (
     MANIFEST_NAME,
     RunDirError,
     TaskFailedError,
@@ -47,6 +41,8 @@ from studies.runner import (  # noqa: E402
     usable_cores,
     write_table,
 )
+from tests import runner_tasks as rt
+from tests.helpers import ROOT
 
 N_TASKS = 6
 SEED = 11
@@ -55,7 +51,7 @@ FP = {"seed": SEED, "code": "test"}
 
 def _env() -> dict[str, str]:
     env = dict(os.environ)
-    env["PYTHONPATH"] = os.pathsep.join([str(TESTS_DIR), str(REPO_DIR)])
+    env["PYTHONPATH"] = str(ROOT)
     return env
 
 
@@ -312,14 +308,14 @@ def _kill_part_way(run_dir: Path, scheduler: str, n_workers: int, n_tasks: int, 
     cmd = [
         sys.executable,
         "-c",
-        "import runner_tasks; runner_tasks.main()",
+        "from tests import runner_tasks; runner_tasks.main()",
         str(run_dir),
         str(n_tasks),
         str(SEED),
         scheduler,
         str(n_workers),
     ]
-    proc = subprocess.Popen(cmd, env=env, cwd=REPO_DIR, start_new_session=True)
+    proc = subprocess.Popen(cmd, env=env, cwd=ROOT, start_new_session=True)
     try:
         deadline = time.monotonic() + 60.0
         n_done = 0
@@ -379,20 +375,20 @@ def test_embedded_cluster_is_loopback_only_without_dashboard(tmp_path, reference
     with runner.open_client(None, n_workers=n_workers) as (client, w, t):
         assert (w, t) == (n_workers, 1)
         info = client.scheduler_info()
-        assert info["address"].startswith("tcp://127.0.0.1:")
+        assert info["address"].startswith("tls://127.0.0.1:")
         assert sorted(ws["nthreads"] for ws in info["workers"].values()) == [1] * n_workers
-        assert all(a.startswith("tcp://127.0.0.1:") for a in info["workers"])
+        assert all(a.startswith("tls://127.0.0.1:") for a in info["workers"])
         pids = [os.getpid(), *client.run(os.getpid).values()]
         addrs = [a for pid in pids for a in _listening(pid)]
         assert addrs and {a.ip for a in addrs} == {"127.0.0.1"}
-        # The scheduler's HTTP endpoint serves health checks only: no dashboard pages.
+        # The scheduler's HTTP endpoint serves nothing (tests/studies/test_security.py tries
+        # more routes and a stranger's attach).
         http = f"http://127.0.0.1:{info['services']['dashboard']}"
-        with urllib.request.urlopen(f"{http}/health", timeout=10) as r:
-            assert r.status == 200
-        with pytest.raises(urllib.error.HTTPError) as err:
-            urllib.request.urlopen(f"{http}/status", timeout=10)
-        assert err.value.code == 404
-        err.value.close()
+        for route in ("/health", "/status"):
+            with pytest.raises(urllib.error.HTTPError) as err:
+                urllib.request.urlopen(f"{http}{route}", timeout=10)
+            assert err.value.code == 404
+            err.value.close()
 
         # The same task set on the embedded cluster gives the same final file.
         result = _run(tmp_path / "run", reference["tasks"], scheduler=client)
@@ -441,7 +437,7 @@ def _control_faults(trim_threshold: str | None) -> float:
     env.pop("MALLOC_TRIM_THRESHOLD_", None)
     if trim_threshold is not None:
         env["MALLOC_TRIM_THRESHOLD_"] = trim_threshold
-    code = "import runner_tasks as rt; print(rt.page_faults_per_allocation())"
+    code = "from tests import runner_tasks as rt; print(rt.page_faults_per_allocation())"
     out = subprocess.run(
         [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
     )
