@@ -17,9 +17,17 @@ from fullsim.mission.config import ConfigError, load_config
 from fullsim.mission.io import code_version, command_line
 
 
+class _Parser(argparse.ArgumentParser):
+    """Usage errors as one line and exit status 2, like every input error."""
+
+    def error(self, message: str):
+        print(f"error: {message} (see 'python -m calibrate --help')", file=sys.stderr)
+        sys.exit(2)
+
+
 def main(argv: list[str] | None = None) -> int:
     """Parse the options, run the calibration and print where it went; return the exit code."""
-    ap = argparse.ArgumentParser(prog="python -m calibrate", description=__doc__.split("\n")[0])
+    ap = _Parser(prog="python -m calibrate", description=__doc__.split("\n")[0])
     ap.add_argument("--config", type=Path, default=None, help="TOML run file (configs/*.toml)")
     ap.add_argument(
         "--out", type=Path, default=Path("out/calibration/white_light_calibration.json")

@@ -449,12 +449,36 @@ def calibrate(
     typer.echo(summary_line(rec, out))
 
 
-def main() -> None:
-    """Entry point of the ``simsim`` console script."""
+def _usage_errors() -> tuple[type[BaseException], ...]:
+    """Click's usage-error class (typer vendors its own copy of click in recent versions)."""
+    import importlib
+
+    found = []
+    for name in ("typer._click.exceptions", "click.exceptions"):
+        try:
+            found.append(importlib.import_module(name).UsageError)
+        except (ImportError, AttributeError):
+            pass
+    return tuple(found)
+
+
+def main(argv: list[str] | None = None) -> None:
+    """Entry point of the ``simsim`` console script.
+
+    Usage errors (an unknown option, a value of the wrong type) are reported like every other
+    input error: one line on stderr, exit status 2.
+    """
     try:
-        app()
-    except KeyboardInterrupt:
+        rc = app(args=argv, prog_name="simsim", standalone_mode=False)
+    except _usage_errors() as exc:
+        ctx = getattr(exc, "ctx", None)
+        hint = f" (see '{ctx.command_path} --help')" if ctx is not None else ""
+        message = " ".join(exc.format_message().split())
+        typer.secho(f"error: {message}{hint}", err=True, fg=typer.colors.RED)
+        sys.exit(2)
+    except (KeyboardInterrupt, typer.Abort):
         sys.exit(130)
+    sys.exit(rc if isinstance(rc, int) else 0)
 
 
 __all__ = ["app", "main"]

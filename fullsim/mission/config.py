@@ -276,6 +276,8 @@ def config_from_dict(data: dict[str, Any]) -> Config:
 def read_toml(path: str | Path) -> dict[str, Any]:
     """The tables of a TOML file; :class:`ConfigError` (one line) if missing or invalid."""
     p = Path(path)
+    if p.is_dir():
+        raise ConfigError(f"configuration file {str(p)!r} is a folder, not a TOML file")
     if not p.is_file():
         raise ConfigError(f"configuration file {str(p)!r} does not exist")
     try:
