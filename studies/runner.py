@@ -726,7 +726,15 @@ def _load_manifest(run_dir: Path) -> dict | None:
         return None
     try:
         data = json.loads(path.read_text(encoding="utf-8"))
-    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as exc:
+    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
+        if (run_dir / PARTS_DIR).is_dir():
+            # A runner folder whose manifest was damaged (it is only ever replaced atomically,
+            # so this is outside damage): the run resumes as if it had none; its parts are
+            # not trusted and are redone, which gives the same final table.
+            logger.warning("%s: unreadable manifest (%s); parts will be redone", path, exc)
+            return None
+        raise RunDirError(f"{path}: unreadable manifest ({exc})") from exc
+    except OSError as exc:
         raise RunDirError(f"{path}: unreadable manifest ({exc})") from exc
     if not isinstance(data, dict) or data.get("format") != MANIFEST_FORMAT:
         raise RunDirError(f"{path}: not a {MANIFEST_FORMAT} file")

@@ -362,6 +362,50 @@ def test_killed_cluster_run_resumes_to_an_identical_table(tmp_path):
     assert _final_sha(run_dir, tmp_path / "final.parquet") == sha256_file(ref)
 
 
+@pytest.mark.parametrize("damage", ["truncated", "removed", "emptied"])
+def test_damaged_or_removed_manifest_resumes_to_an_identical_table(tmp_path, reference, damage):
+    run_dir = tmp_path / "run"
+    _run(run_dir, reference["tasks"])
+    m = run_dir / MANIFEST_NAME
+    if damage == "truncated":
+        m.write_bytes(m.read_bytes()[: len(m.read_bytes()) // 2])
+    elif damage == "removed":
+        m.unlink()
+    else:
+        m.write_bytes(b"")
+    result = _run(run_dir, reference["tasks"])
+    # The parts are no longer vouched for by a record: every one is redone, none is lost.
+    assert (result.n_skipped, result.n_run) == (0, N_TASKS)
+    assert _final_sha(run_dir, tmp_path / "final.parquet") == reference["sha"]
+
+
+def test_killed_worker_is_replaced_and_the_run_completes_identically(tmp_path, monkeypatch):
+    import signal
+    import threading
+
+    n_tasks = 16
+    tasks = rt.make_tasks(n_tasks, SEED)
+    ref = tmp_path / "ref.parquet"
+    write_table(rt.reference_table(tasks), ref)
+    monkeypatch.setenv(rt.SLEEP_ENV, "0.3")  # inherited by the spawned workers
+    n_workers = min(2, usable_cores())
+    killed = []
+    with runner.open_client(None, n_workers=n_workers) as (client, _, _):
+
+        def kill_one():
+            time.sleep(1.5)  # a few tasks are running or done by then
+            pid = next(iter(client.run(os.getpid).values()))
+            os.kill(pid, signal.SIGKILL)
+            killed.append(pid)
+
+        killer = threading.Thread(target=kill_one)
+        killer.start()
+        result = _run(tmp_path / "run", tasks, scheduler=client)
+        killer.join()
+    assert killed and result.n_run == n_tasks
+    assert _final_sha(tmp_path / "run", tmp_path / "final.parquet") == sha256_file(ref)
+
+
 # ---------------------------------------------------------------------------------------------
 # Dask: embedded cluster, external cluster, security, threads
 
