@@ -81,3 +81,78 @@ def test_sigkill_then_rerun_gives_the_same_delay_file(small_schedule, tmp_path):
     assert sha(out / "delays.parquet") == sha(ref / "delays.parquet")
     summary = json.loads((out / "summary.json").read_text())
     assert summary["n_tasks_skipped"] == n_total - 1
+
+
+def _fast(cfg_path: Path, sched: Path, out: Path, **kw):
+    from fullsim.mission.config import load_config
+    from studies.mission import run_mission
+
+    cfg = load_config(cfg_path)
+    kw.setdefault("scheduler", "synchronous")
+    return run_mission(cfg, cfg.run.seed, "fast", sched, out, batch=60, progress=False, **kw)
+
+
+def test_the_lock_covers_the_whole_run(small_schedule, tmp_path):
+    from studies.runner import RunDirError, run_lock
+
+    out = tmp_path / "run"
+    out.mkdir()
+    with run_lock(out), pytest.raises(RunDirError, match="another run is using"):
+        _fast(small_schedule / "config.toml", small_schedule, out)
+    assert not (out / "delays.parquet").exists() and not (out / "run").exists()
+
+
+def test_throughput_counts_only_this_invocation(small_schedule, tmp_path):
+    first = _fast(small_schedule / "config.toml", small_schedule, tmp_path / "run")
+    again = _fast(small_schedule / "config.toml", small_schedule, tmp_path / "run")
+    assert first["obs_steps_simulated"] > 0 and first["n_tasks_skipped"] == 0
+    assert again["n_tasks_skipped"] == again["n_tasks"]
+    assert again["obs_steps_simulated"] == 0 and again["obs_steps_per_s"] == 0.0
+
+
+def test_nothing_is_written_outside_out(small_schedule, tmp_path, monkeypatch):
+    import tempfile
+
+    tmp = tmp_path / "system_tmp"
+    tmp.mkdir()
+    monkeypatch.setenv("TMPDIR", str(tmp))  # the workers inherit it
+    monkeypatch.setattr(tempfile, "tempdir", str(tmp))
+    out = tmp_path / "run"
+    s = _fast(small_schedule / "config.toml", small_schedule, out, scheduler=None, n_workers=1)
+    assert s["n_workers"] == 1 and (out / "delays.parquet").is_file()
+    assert list(tmp.iterdir()) == []  # no Dask scratch, no lock files
+    assert not list(out.rglob(".dask-scratch-*"))  # the run's own scratch removed at exit
+
+
+def test_code_version_runs_no_git(monkeypatch):
+    import subprocess as sp
+
+    from fullsim.mission import io
+
+    def no(*a, **k):
+        raise AssertionError("code_version must not start a process")
+
+    monkeypatch.setattr(sp, "run", no)
+    monkeypatch.setattr(sp, "Popen", no)
+    io.code_version.cache_clear()
+    v = io.code_version()
+    assert v.startswith("0.") or v.startswith("0+")
+    io.code_version.cache_clear()
+
+
+def test_gridfit_leaves_no_file_of_an_earlier_fit(tmp_path):
+    from gridfit.app import run_gridfit
+    from studies.common import load_study_config, make_schedule_dir
+
+    # A rigid network small enough for a quick grid fit (the study's test scale).
+    cfg, _ = load_study_config(ROOT / "configs" / "study_uncalibrated_test.toml")
+    sched = tmp_path / "sched"
+    make_schedule_dir(cfg, cfg.run.seed, sched, plot=False)
+    out = tmp_path / "fit"
+    run_gridfit(out, sched, synthetic_sigma_nm=0.5, progress=False)
+    assert (out / "delays_synthetic.parquet").is_file() and (out / "tiles_true.parquet").is_file()
+    _fast(sched / "config.toml", sched, tmp_path / "run")
+    run_gridfit(out, sched, delays_path=tmp_path / "run" / "delays.parquet", progress=False)
+    assert not (out / "delays_synthetic.parquet").exists()
+    assert not (out / "tiles_true.parquet").exists()
+    assert (out / "catalog_estimated.parquet").is_file()
