@@ -7,7 +7,7 @@ and :func:`load_law` (the shipped calibration by default).
 
 from __future__ import annotations
 
-import importlib
+from fullsim.mission.lazy import lazy_exports
 
 _EXPORTS = {
     "simulate_batch_fast": "fastsim.run",
@@ -18,11 +18,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'fastsim' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_exports("fastsim", _EXPORTS)

@@ -17,7 +17,7 @@ fidelities share); ``observers``; ``run`` (the 1 kHz loop only).
 
 from __future__ import annotations
 
-import importlib
+from fullsim.mission.lazy import lazy_exports
 
 _EXPORTS = {
     "Config": "fullsim.mission.config",
@@ -35,11 +35,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'fullsim' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_exports("fullsim", _EXPORTS)

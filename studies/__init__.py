@@ -9,7 +9,7 @@ user-defined field error (:func:`add_field_error`), grid fits scored against the
 
 from __future__ import annotations
 
-import importlib
+from fullsim.mission.lazy import lazy_exports
 
 _EXPORTS = {
     "load_study_config": "studies.api",
@@ -28,11 +28,4 @@ _EXPORTS = {
 __all__ = sorted(_EXPORTS)
 
 
-def __getattr__(name: str):
-    if name not in _EXPORTS:
-        raise AttributeError(f"module 'studies' has no attribute {name!r}")
-    return getattr(importlib.import_module(_EXPORTS[name]), name)
-
-
-def __dir__() -> list[str]:
-    return __all__
+__getattr__, __dir__ = lazy_exports("studies", _EXPORTS)
