@@ -35,7 +35,8 @@ Choices (where model §10 leaves room):
   by Gauss-Newton (Jacobian recomputed each iteration: the lead-in, the reference path) or,
   in the 1 kHz loop, with the gain frozen per observation (:meth:`AttitudeSolver.gain`): the
   Jacobian moves by ~θ ~ 1e-5 relative over arcsec rotations, so each iteration contracts the
-  error by ~1e-5 and 2 iterations from the previous millisecond reach the float64 floor.
+  error by ~1e-5: starting from the previous millisecond's solution, the loop's one iteration
+  per millisecond (:class:`fullsim.dp.Processing`) tracks it to ~1e-14 rad.
   Any number of guides G ≥ 2 is accepted.
 """
 
