@@ -582,7 +582,7 @@ def _prepare(
         raise ValueError(
             f"baseline_length = {baseline_length!r}: allowed {', '.join(BASELINE_OPTIONS)}"
         )
-    validate_delays(delays, catalog, schedule)
+    validate_delays(delays, catalog, schedule, exclude_flags)
     keep = usable_observations(delays, exclude_flags)
     n_flagged = int((~keep).sum())
     d_all = delays.loc[keep]

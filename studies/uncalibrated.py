@@ -150,7 +150,7 @@ def tile_fit_residuals(
     tile_id : ndarray[N]
         Tile of each delay.
     s_true : ndarray[N, 3]
-        Unit direction of each observed star (ICRS).
+        Unit direction of each observed star (ecliptic frame of the catalog).
 
     Returns
     -------

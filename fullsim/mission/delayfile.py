@@ -62,7 +62,10 @@ def _ids(values: np.ndarray, limit: int = 5) -> str:
 
 
 def validate_delays(
-    delays: pd.DataFrame, catalog: pd.DataFrame, schedule: pd.DataFrame | None = None
+    delays: pd.DataFrame,
+    catalog: pd.DataFrame,
+    schedule: pd.DataFrame | None = None,
+    exclude_flags: int = EXCLUDE_FLAGS,
 ) -> None:
     """Check a delay table against the catalog (and schedule); raise on the first problem.
 
@@ -74,6 +77,9 @@ def validate_delays(
         A-priori catalog holding every observed star.
     schedule : DataFrame, optional
         Schedule table; when given every tile id must be in it.
+    exclude_flags : int
+        Flag bits of the observations the fit leaves out: their ``delay_m`` and ``sigma_m``
+        may be NaN (an observation with fewer than two good readouts has no measurement).
 
     Raises
     ------
@@ -89,6 +95,9 @@ def validate_delays(
     if len(delays) == 0:
         raise ValueError("delay table has no observations")
     obs_id = delays["obs_id"].to_numpy()
+    # The measurement of an observation the fit leaves out (lock loss, closure) may be NaN
+    # (fewer than two good readouts): it must not block the fit of all the others.
+    used = usable_observations(delays, exclude_flags)
     for col in DELAY_COLUMNS:
         v = delays[col].to_numpy()
         if not np.issubdtype(v.dtype, np.number):
@@ -97,13 +106,15 @@ def validate_delays(
             # float32 keeps ~7 digits: a 1 m delay would lose everything below 0.1 µm.
             raise ValueError(f"delay table column {col!r} is {v.dtype}; it must be float64")
         bad = ~np.isfinite(v.astype(np.float64))
+        if col in ("delay_m", "sigma_m"):
+            bad &= used
         if bad.any():
             raise ValueError(
                 f"delay table column {col!r} has {int(bad.sum())} NaN or infinite value(s) "
                 f"(obs_id {_ids(obs_id[bad])})"
             )
     sigma = delays["sigma_m"].to_numpy(np.float64)
-    bad = sigma <= 0
+    bad = (sigma <= 0) & used
     if bad.any():
         raise ValueError(
             f"delay table column 'sigma_m' has {int(bad.sum())} non-positive formal error(s) "

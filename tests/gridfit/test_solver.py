@@ -350,6 +350,28 @@ def test_poorly_observed_star_is_an_error(small):
         solve(delays[keep], small.catalog_apriori, small.t_ref_s, small.obs_apriori)
 
 
+def test_a_flagged_observation_without_a_measurement_is_left_out(small):
+    """An observation with fewer than two good readouts has NaN delay and σ and is flagged; it
+    must be left out like any flagged one, not block the fit (an unflagged NaN is refused)."""
+    from fullsim.mission.delayfile import FLAG_LOCK_LOSS
+
+    delays, _ = synthetic_delays(small.obs_true, small.catalog_true, small.t_ref_s, SIGMA_M, 43)
+    d = delays.copy()
+    d["flags"] = np.int64(0)
+    d.loc[7, ["delay_m", "sigma_m"]] = np.nan
+    with pytest.raises(ValueError, match="'delay_m' has 1 NaN"):
+        solve(d, small.catalog_apriori, small.t_ref_s, small.obs_apriori, formal_errors=False,
+              diagnostics=False)  # fmt: skip
+    d.loc[7, "flags"] = FLAG_LOCK_LOSS
+    sol = solve(d, small.catalog_apriori, small.t_ref_s, small.obs_apriori, formal_errors=False,
+                diagnostics=False)  # fmt: skip
+    kept = delays.drop(index=7).reset_index(drop=True)
+    ref = solve(kept, small.catalog_apriori, small.t_ref_s, small.obs_apriori,
+                formal_errors=False, diagnostics=False)  # fmt: skip
+    assert sol.n_obs_flagged == 1 and sol.n_observations == ref.n_observations
+    np.testing.assert_array_equal(sol.params, ref.params)
+
+
 @pytest.mark.slow
 def test_nominal_scale_noise_free_recovery():
     """The full 27 000-tile mission (configs/nominal.toml): exact delays give the truth back
