@@ -672,7 +672,18 @@ def _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir, http_
     # The nanny exports the pre-spawn variables into this process before spawning workers;
     # put the driver's own values back afterwards.
     saved = {var: os.environ.get(var) for var in env}
+
+    def restore() -> None:
+        for var, value in saved.items():
+            if value is None:
+                os.environ.pop(var, None)
+            else:
+                os.environ[var] = value
+
     try:
+        # Dask lets this process's environment override pre-spawn-environ: put the intended
+        # values there too, so that a value left behind (below) cannot win.
+        os.environ.update({k: str(v) for k, v in env.items() if v is not None})
         # The statistical profiler samples every thread's stack every 10 ms under the GIL;
         # nothing reads those profiles here (the dashboard is off).
         settings: dict[str, Any] = {
@@ -703,15 +714,13 @@ def _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir, http_
         shutil.rmtree(scratch, ignore_errors=True)
         raise
     finally:
-        for var, value in saved.items():
-            if value is None:
-                os.environ.pop(var, None)
-            else:
-                os.environ[var] = value
+        restore()
     try:
         yield cluster, security, w, t
     finally:
         cluster.close()
+        # A nanny that restarted a dead worker exported its variables here again.
+        restore()
         shutil.rmtree(scratch, ignore_errors=True)
 
 

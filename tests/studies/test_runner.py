@@ -390,6 +390,7 @@ def test_killed_worker_is_replaced_and_the_run_completes_identically(tmp_path, m
     monkeypatch.setenv(rt.SLEEP_ENV, "0.3")  # inherited by the spawned workers
     n_workers = min(2, usable_cores())
     killed = []
+    env_before = {v: os.environ.get(v) for v in runner.THREAD_ENV_VARS}
     with runner.open_client(None, n_workers=n_workers) as (client, _, _):
 
         def kill_one():
@@ -404,6 +405,9 @@ def test_killed_worker_is_replaced_and_the_run_completes_identically(tmp_path, m
         killer.join()
     assert killed and result.n_run == n_tasks
     assert _final_sha(tmp_path / "run", tmp_path / "final.parquet") == sha256_file(ref)
+    # The nanny exported the workers' thread variables into this process when it restarted
+    # the dead worker; they must not outlive the cluster (the next cluster would inherit them).
+    assert {v: os.environ.get(v) for v in runner.THREAD_ENV_VARS} == env_before
 
 
 # ---------------------------------------------------------------------------------------------
