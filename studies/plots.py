@@ -20,18 +20,19 @@ def wrap_lon(lon_rad: np.ndarray) -> np.ndarray:
 
 
 def plot_sky(
-    path: str | Path,
+    target,
     fields: np.ndarray,
     catalog: pd.DataFrame,
     obs: pd.DataFrame,
     title: str = "",
-) -> Path:
+):
     """Sky map of the schedule: field centres and grid stars coloured by observation count.
 
     Parameters
     ----------
-    path : path
-        PNG to write.
+    target : path or matplotlib Axes
+        A PNG to write (a new figure), or an Axes with the ``"mollweide"`` projection to draw
+        on (e.g. ``fig.add_subplot(projection="mollweide")``).
     fields : ndarray[n_fields, 3]
         Field-centre unit vectors (ecliptic).
     catalog : DataFrame
@@ -45,8 +46,11 @@ def plot_sky(
     ]
     f_lon = np.arctan2(fields[:, 1], fields[:, 0])
     f_lat = np.arcsin(np.clip(fields[:, 2], -1, 1))
-    fig = Figure(figsize=(10, 5.6), dpi=100)
-    ax = fig.add_subplot(111, projection="mollweide")
+    if isinstance(target, (str, Path)):
+        fig = Figure(figsize=(10, 5.6), dpi=100)
+        ax = fig.add_subplot(111, projection="mollweide")
+    else:
+        ax, fig = target, target.figure
     ax.scatter(wrap_lon(f_lon), f_lat, s=6, marker="+", c="0.6", lw=0.6, label="field centres")
     sc = ax.scatter(
         wrap_lon(grid["lon_rad"].to_numpy()),
@@ -63,6 +67,8 @@ def plot_sky(
     ax.set_xticklabels([])
     ax.set_title(title or "Schedule: fields and grid stars (ecliptic, Mollweide)")
     ax.legend(loc="lower right", fontsize=7, markerscale=2)
-    path = Path(path)
+    if not isinstance(target, (str, Path)):
+        return ax
+    path = Path(target)
     fig.savefig(path)
     return path
