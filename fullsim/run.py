@@ -20,6 +20,7 @@ science fringe and :func:`_readouts` closes the science readouts that complete.
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -82,6 +83,11 @@ class LoopConstants:
     @property
     def n_bins(self) -> int:
         return self.instrument.n_bins
+
+    @functools.cached_property
+    def fringe_model(self) -> tuple:
+        """(visibility, wavelengths, cell centres, cell width): WHITE's instrument arguments."""
+        return (self.vis, self.lam_t, self.xbar_t, self.instrument.cell_width_m)
 
     @property
     def n_sub(self) -> int:
@@ -313,8 +319,7 @@ def _millisecond(loop, sci, blk, dp, m: int, i: int, observers) -> None:
     delta = d_geo - d_line[:, None, :]  # [B, S, 3] at the sub-step midpoints
     # WHITE (guides every millisecond) and WHPERT
     dg = delta[:, :, 1:].permute(0, 2, 1).reshape(2 * B, n_sub)
-    ins_t = (loop.vis, loop.lam_t, loop.xbar_t, loop.instrument.cell_width_m)
-    exp_g = expected_counts(dg, loop.f0_guide_t, *ins_t)
+    exp_g = expected_counts(dg, loop.f0_guide_t, *loop.fringe_model)
     gauge_meas, line_meas, roll_meas = metrology(
         su, g.gauge_m, d_line, g.roll_rad, su.walk.at(t_ms * 1e-3),
         blk.z_gauge[:, i], blk.z_line[:, i], blk.z_roll[:, i],
@@ -347,8 +352,7 @@ def _science_ms(loop, sci, g, delta, line_meas, d_line, d_exp, closure, rel, obs
     """Add millisecond ``rel`` of the integration to the running science readouts."""
     active = rel <= loop.n_ro_t * loop.n_co_t
     act = active.to(torch.float64)
-    ins_t = (loop.vis, loop.lam_t, loop.xbar_t, loop.instrument.cell_width_m)
-    exp_s = expected_counts(delta[:, :, 0], loop.f0_sci_t, *ins_t)
+    exp_s = expected_counts(delta[:, :, 0], loop.f0_sci_t, *loop.fringe_model)
     sci.acc_counts += exp_s * act[:, None, None]
     # Difference the two ~1 m terms before summing (picometre resolution).
     sci.acc_diff += (line_meas[:, 0] - d_exp) * act

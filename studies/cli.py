@@ -72,13 +72,13 @@ def cluster(scheduler, tls_ca_file=None, tls_cert=None, tls_key=None, insecure=F
     """
     from studies.runner import SchedulerError, cluster_size, connect_scheduler
 
-    if workers is not None and workers != 0:
+    if workers is not None and workers < 0:
+        fail(f"--workers {workers}: must be >= 0 (0 runs in-process)")
+    if workers:
         try:
             cluster_size(workers, 1)
         except ValueError as exc:
             fail(f"--workers {workers}: {exc}")
-    if workers is not None and workers < 0:
-        fail(f"--workers {workers}: must be >= 0 (0 runs in-process)")
     if scheduler in (None, "synchronous"):
         yield scheduler
         return

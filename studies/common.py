@@ -147,8 +147,6 @@ def _refuse_non_finite(where: str, value: Any) -> None:
             _refuse_non_finite(f"{where}.{k}", v)
     elif isinstance(value, (list, tuple)):
         for i, v in enumerate(value):
-            if isinstance(v, float) and not math.isfinite(v):
-                raise ValueError(f"study {where}[{i}] = {v!r}: every value must be a finite number")
             _refuse_non_finite(f"{where}[{i}]", v)
 
 

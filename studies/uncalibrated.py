@@ -16,9 +16,9 @@ feed-forward from the expected and guide delays, never from the science metrolog
 regularised delay of every readout, and the reported delay, gain exactly that constant and
 nothing else changes.  Each seed is therefore simulated once with σ_u = 0, and each sweep
 point adds :func:`fullsim.whpert.uncalibrated_error_m` to ``delay_m`` (:func:`add_uncalibrated`)
-before its grid fit.  ``tests/test_studies.py`` checks that this equals a direct run with the error
-configured to < 1 pm, both forms, both fidelities.  The σ_u = 0 point is one grid fit shared by
-the two forms.
+before its grid fit.  ``tests/studies/test_studies.py`` checks that this equals a direct run
+with the error configured to < 1 pm, both forms, both fidelities.  The σ_u = 0 point is one
+grid fit shared by the two forms.
 
 Options (``[study]`` table of the study file, or keyword arguments):
 
