@@ -254,6 +254,7 @@ def fit_schedule(
         baseline_length=options.baseline_length,
         tolerance_uas=options.tolerance_uas,
         max_iterations=options.max_iterations,
+        excess_noise=options.excess_noise,
         progress=progress,
     )
     cat, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
@@ -301,6 +302,8 @@ def _solution_summary(sol: GridSolution) -> dict:
         "chi2": sol.chi2,
         "dof": sol.dof,
         "chi2_reduced": sol.chi2_reduced,
+        "chi2_reduced_formal": sol.chi2_reduced_formal,
+        "excess_noise_nm": sol.excess_noise_m * 1e9,
         "max_last_update_uas": sol.max_last_update_uas,
         "update_history_uas": sol.update_history_uas,
         "baseline_length": sol.baseline_length,

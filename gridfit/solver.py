@@ -121,6 +121,8 @@ class GridSolution:
     residuals_m: np.ndarray
     excluded_tiles: np.ndarray
     n_obs_flagged: int
+    excess_noise_m: float = 0.0
+    chi2_reduced_formal: float = float("nan")
     extra: dict = field(default_factory=dict)
 
     def catalog_frame(self, catalog: pd.DataFrame | None = None) -> pd.DataFrame:
@@ -397,6 +399,7 @@ def solve(
     max_iterations: int = 10,
     formal_errors: bool = True,
     diagnostics: bool = True,
+    excess_noise: bool = False,
     min_obs_per_star: int = 6,
     exclude_flags: int = 0b011,
     progress: bool = False,
@@ -428,6 +431,11 @@ def solve(
         Gauss–Newton iterations at most.
     formal_errors : bool
         Compute the formal errors (selected inverse); without them they are NaN.
+    excess_noise : bool
+        Estimate one excess noise ε per observation from the fit's own residuals (the ε ≥ 0
+        for which χ² with weights 1/(σ² + ε²) equals its degrees of freedom), refit with those
+        weights, and report ε and the formal errors that follow from them.  Off: weights
+        1/σ² as in model §13.  See docs/model/13_gridfit.md, "Excess noise".
     diagnostics : bool
         Estimate the condition number and the gauge-mode Rayleigh quotients (a few dozen
         extra solves).
@@ -467,6 +475,7 @@ def solve(
             max_iterations=max_iterations,
             formal_errors=formal_errors,
             diagnostics=diagnostics,
+            excess_noise=excess_noise,
             min_obs_per_star=min_obs_per_star,
             exclude_flags=exclude_flags,
             progress=progress,
@@ -554,6 +563,7 @@ def _solve(
     max_iterations,
     formal_errors,
     diagnostics,
+    excess_noise,
     min_obs_per_star,
     exclude_flags,
     progress,
@@ -570,7 +580,99 @@ def _solve(
     timings["setup_s"] = time.perf_counter() - t_start
     st = _State(pb.p_ap.copy(), np.zeros((pb.n_t, 2)), np.zeros(pb.n_t), pb.length0.copy())
     it = _iterate(pb, st, max_iterations, tolerance_uas, timings)
-    return _finish(pb, st, it, baseline_length, formal_errors, diagnostics, timings, t_start)
+    chi2_formal = _chi2_reduced(pb, st)
+    eps_m = 0.0
+    if excess_noise and it.status == 0:
+        eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings)
+    sol = _finish(pb, st, it, baseline_length, formal_errors, diagnostics, timings, t_start)
+    sol.excess_noise_m = eps_m
+    sol.chi2_reduced_formal = chi2_formal
+    return sol
+
+
+def _residuals(pb: _Problem, st: _State) -> np.ndarray:
+    """Observed minus modelled delay of every fitted observation, m."""
+    net = pb.net
+    x, y, z, L = _tile_state(pb, st)
+    to = net.tile_obs
+    dmod = model_delays(st.params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], L[to], st.offset[to])
+    return pb.delay_obs - dmod
+
+
+def _dof(pb: _Problem) -> int:
+    """Observations minus parameters, plus the six gauge constraints."""
+    return int(pb.n_obs - (5 * pb.n_s + pb.n_tp * pb.n_t + int(pb.has_global)) + 6)
+
+
+def _chi2_reduced(pb: _Problem, st: _State) -> float:
+    """χ²/dof of the current state with the weights of the delay file (1/σ²)."""
+    sigma = pb.d["sigma_m"].to_numpy(np.float64)
+    dof = _dof(pb)
+    return float(np.sum((_residuals(pb, st) / sigma) ** 2) / dof) if dof > 0 else float("nan")
+
+
+def excess_noise_m(resid_m: np.ndarray, sigma_m: np.ndarray, dof: int) -> float:
+    """The excess noise ε ≥ 0 for which Σ r²/(σ² + ε²) = dof (0 when χ² ≤ dof already).
+
+    Parameters
+    ----------
+    resid_m, sigma_m : ndarray[N]
+        Post-fit residuals and formal errors of the observations, m.
+    dof : int
+        Degrees of freedom of the fit (> 0).
+
+    Returns
+    -------
+    float
+        ε, m.  The left side falls monotonically with ε², so the root is unique; it is found
+        by bisection on ε² to a relative 1e-10.
+    """
+    r2 = np.asarray(resid_m, np.float64) ** 2
+    s2 = np.asarray(sigma_m, np.float64) ** 2
+    if dof <= 0 or np.sum(r2 / s2) <= dof:
+        return 0.0
+    lo, hi = 0.0, float(np.sum(r2)) / dof  # at ε² = Σr²/dof the sum is already below dof
+    while hi - lo > 1e-10 * hi:
+        mid = 0.5 * (lo + hi)
+        if np.sum(r2 / (s2 + mid)) > dof:
+            lo = mid
+        else:
+            hi = mid
+    return float(np.sqrt(0.5 * (lo + hi)))
+
+
+def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings):
+    """Alternate the excess-noise estimate and the weighted solution until ε settles.
+
+    The residuals of a converged solution give ε; the solution is iterated again with weights
+    1/(σ² + ε²) from where it stands (a change of weights moves it little, so one or two
+    Gauss–Newton steps converge), and the cycle repeats until ε changes by < 1e-4 relative.
+    """
+    sigma = pb.d["sigma_m"].to_numpy(np.float64)
+    dof = _dof(pb)
+    eps = 0.0
+    for _ in range(8):
+        new = excess_noise_m(_residuals(pb, st), sigma, dof)
+        settled = abs(new - eps) <= 1e-4 * max(new, 1e-300)
+        eps = new
+        pb.w_obs = 1.0 / np.sqrt(sigma**2 + eps**2)
+        if settled or eps == 0.0:
+            break
+        t0 = time.perf_counter()
+        nxt = _iterate(pb, st, max_iterations, tolerance_uas, timings)
+        nxt.iterations += it.iterations
+        nxt.history = it.history + nxt.history
+        nxt.breakdown = it.breakdown + nxt.breakdown
+        nxt.chi2_hist = it.chi2_hist + nxt.chi2_hist
+        it = nxt
+        timings["excess_noise_s"] = timings.get("excess_noise_s", 0.0) + time.perf_counter() - t0
+        if it.status != 0:
+            break
+    # The formal errors use the last factorisation: make it the one of the final weights (its
+    # step, below the tolerance by now, is not applied).
+    it.lin = _linearise(pb, st)
+    it.step = _step(pb, st, it.lin, timings)
+    return eps, it
 
 
 def _prepare(

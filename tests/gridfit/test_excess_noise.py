@@ -1,0 +1,92 @@
+"""The grid fit's excess noise (docs/model/13_gridfit.md): an oracle root-finder for the estimator,
+a planted excess recovered from synthetic delays, and Monte Carlo of the formal errors with and
+without it."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.optimize import brentq
+
+from fullsim.mission.config import Config
+from fullsim.mission.schedule import make_schedule
+from gridfit.score import star_errors
+from gridfit.solver import excess_noise_m, solve
+from gridfit.synthetic import synthetic_delays
+from tests.gridfit.test_solver import truth_in_apriori_gauge
+
+SIGMA_M = 0.35e-9  # formal error written in the delay file
+EXCESS_M = 0.25e-9  # planted noise the formal errors do not carry
+
+
+@pytest.fixture(scope="module")
+def small():
+    """The widened-FoR network of test_solver (150 stars, 300 tiles)."""
+    cfg = Config().with_overrides(
+        sky=dict(n_grid=150, n_guide=300),
+        schedule=dict(n_tiles=300, n_fields=30, for_radius_deg=30.0, max_targets=20),
+    )
+    return make_schedule(cfg, 3)
+
+
+def test_estimator_matches_an_independent_root_finder():
+    rng = np.random.default_rng(5)
+    sigma = rng.uniform(0.1e-9, 1e-9, 5000)
+    resid = rng.normal(0.0, np.hypot(sigma, 0.3e-9))
+    dof = 4200
+    eps = excess_noise_m(resid, sigma, dof)
+    # brentq on the same equation in ε² (nm²): an independent solver of Σ r²/(σ² + ε²) = dof.
+    r2, s2 = (resid * 1e9) ** 2, (sigma * 1e9) ** 2
+    ref = np.sqrt(brentq(lambda e2: np.sum(r2 / (s2 + e2)) - dof, 0.0, 10.0, xtol=1e-14))
+    assert eps * 1e9 == pytest.approx(ref, rel=1e-8)
+    # χ² already at or below the degrees of freedom: no excess.
+    assert excess_noise_m(0.5 * sigma, sigma, dof) == 0.0
+
+
+def _delays(small, seed, extra_m):
+    delays, _ = synthetic_delays(small.obs_true, small.catalog_true, small.t_ref_s, SIGMA_M, seed)
+    rng = np.random.default_rng(1000 + seed)
+    delays["delay_m"] = delays["delay_m"] + rng.normal(0.0, extra_m, len(delays))
+    return delays
+
+
+def test_planted_excess_noise_is_recovered_and_makes_the_formal_errors_honest(small):
+    seeds = [31, 32, 33, 34]
+    z2_on, z2_off, eps = [], [], []
+    for seed in seeds:
+        delays = _delays(small, seed, EXCESS_M)
+        ref = None
+        for on, store in ((True, z2_on), (False, z2_off)):
+            sol = solve(
+                delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori, excess_noise=on
+            )
+            assert sol.success
+            ref = truth_in_apriori_gauge(small, sol.star_id) if ref is None else ref
+            store.append((star_errors(sol.params, ref) / sol.formal_errors).ravel() ** 2)
+            if on:
+                eps.append(sol.excess_noise_m)
+                assert sol.chi2_reduced == pytest.approx(1.0, abs=1e-6)
+                # The χ² with the file's errors is what the fit started from.
+                assert sol.chi2_reduced_formal > 1.3
+    # ε² is χ²'s excess over dof times σ²: its SE is √(2/dof) (σ² + ε²) per seed.
+    dof = sol.dof
+    se_eps2 = np.sqrt(2.0 / dof) * (SIGMA_M**2 + EXCESS_M**2) / np.sqrt(len(seeds))
+    mean_eps2 = float(np.mean(np.square(eps)))
+    assert abs(mean_eps2 - EXCESS_M**2) < 4 * se_eps2, (np.sqrt(mean_eps2), EXCESS_M)
+    # With ε the formal errors match the actual ones; without it they are low by the factor
+    # (σ² + ε²)/σ² = 1.51 in variance.  The mean of z² over 3750 correlated parameters and four
+    # seeds scatters by ~0.03 (test_solver's dense estimate for this network); 0.12 is 4 of it.
+    assert abs(np.mean(np.concatenate(z2_on)) - 1.0) < 0.12
+    assert abs(np.mean(np.concatenate(z2_off)) - (1 + (EXCESS_M / SIGMA_M) ** 2)) < 0.18
+
+
+def test_no_excess_is_found_where_the_formal_errors_are_right(small):
+    eps2 = []
+    for seed in (41, 42, 43):
+        sol = solve(
+            _delays(small, seed, 0.0), small.catalog_apriori, small.t_ref_s, small.obs_apriori,
+            excess_noise=True,
+        )  # fmt: skip
+        eps2.append(sol.excess_noise_m**2)
+    # ε² ≥ 0 is the positive part of a zero-mean estimate with SE √(2/dof) σ.
+    assert np.mean(eps2) < 3 * np.sqrt(2.0 / sol.dof) * SIGMA_M**2
