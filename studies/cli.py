@@ -340,7 +340,9 @@ def _demo(cfg: Config, seed: int, out: Path, workers: int | None) -> dict:
 def study(
     name: Annotated[
         str,
-        typer.Argument(help="uncalibrated-delay, white-light-bias, feed-forward or calibration."),
+        typer.Argument(
+            help="uncalibrated-delay, white-light-bias, feed-forward, calibration or knee."
+        ),
     ],
     config: Annotated[
         Path | None,

@@ -12,7 +12,8 @@ progress, **options) -> summary``):
 - ``uncalibrated-delay`` (model §15.1): :func:`studies.uncalibrated.run_uncalibrated`;
 - ``white-light-bias`` (model §15.2): :func:`studies.wl_bias.run_wl_bias`;
 - ``feed-forward`` (model §15.3): :func:`studies.feedforward.run_feedforward`;
-- ``calibration`` (model §14): :func:`studies.calibration.study_calibration`.
+- ``calibration`` (model §14): :func:`studies.calibration.study_calibration`;
+- ``knee`` (model §15.4): :func:`studies.knee.run_knee`.
 
 This module imports the studies; no study imports it (shared helpers are in
 :mod:`studies.common`).  A study TOML file keeps the physical configuration (validated by
@@ -32,6 +33,7 @@ from fullsim.mission.config import Config
 from studies.calibration import study_calibration
 from studies.common import load_study_config, merge_options
 from studies.feedforward import run_feedforward
+from studies.knee import run_knee
 from studies.uncalibrated import run_uncalibrated
 from studies.wl_bias import run_wl_bias
 
@@ -43,6 +45,7 @@ STUDIES: dict[str, Callable[..., dict[str, Any]]] = {
     "white-light-bias": run_wl_bias,
     "feed-forward": run_feedforward,
     "calibration": study_calibration,
+    "knee": run_knee,
 }
 
 

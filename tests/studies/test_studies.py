@@ -462,10 +462,15 @@ def test_parse_option():
 
 def test_study_files_load():
     for name in ("study_uncalibrated.toml", "study_uncalibrated_quick.toml",
-                 "study_uncalibrated_test.toml"):  # fmt: skip
+                 "study_uncalibrated_test.toml", "study_knee.toml",
+                 "study_knee_test.toml"):  # fmt: skip
         cfg, options = load_study_config(ROOT / "configs" / name)
         ccfg = cfg.with_overrides(**options.get("check", {}).get("config", {}))
         assert ccfg.schedule.n_tiles >= 1
+        if "knee" in name:
+            from studies.knee import _validate
+
+            assert _validate(dict(options))["cases"]
 
 
 def test_points_average_over_seeds_with_the_pooled_seed_scatter():
