@@ -358,20 +358,32 @@ def study(
     scheduler_timeout: TimeoutOpt = 10.0,
     workers: WorkersOpt = None,
     force: ForceOpt = False,
+    option: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--option",
+            help="A study option KEY=VALUE (VALUE in TOML syntax), over the file's [study]; "
+            "repeatable, e.g. --option 'forms=[\"cubic\"]' --option check.enabled=false.",
+        ),
+    ] = None,
 ):
     """Run a study of model §15: results table (Parquet + CSV), summary.json and plots."""
     from fullsim.mission.io import check_out_dir
+    from studies.common import parse_option
     from studies.registry import run_study
 
     t0 = time.perf_counter()
     try:
         check_out_dir(out, "study", force)
+        options = dict(parse_option(text) for text in option or [])
     except ValueError as exc:
         fail(str(exc))
     with cluster(scheduler, tls_ca_file, tls_cert, tls_key, insecure, scheduler_timeout,
                  workers) as sched:  # fmt: skip
         try:
-            s = run_study(name, config, out, seed=seed, scheduler=sched, n_workers=workers)
+            s = run_study(
+                name, config, out, seed=seed, scheduler=sched, n_workers=workers, **options
+            )
         except run_errors() as exc:
             fail(str(exc))
     keys = [k for k in ("sigma0_uas", "sigma0_err_uas", "sigma_k_pm", "sigma_k_err_pm") if k in s]

@@ -404,20 +404,11 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
 
 def _seed_inputs(cfg, out, seed, o, common) -> tuple[Path, dict, list[tuple[int, Path]]]:
     """The schedule and the σ_u = 0 delay file of every seed (read or simulated)."""
-    from fullsim.mission.io import read_provenance
     from studies.mission import run_mission
 
     n = max(o["seeds"], o["anchor_seeds"])
     if o["delays"]:
-        sdir = Path(o["schedule"])
-        ssum = json.loads((sdir / "summary.json").read_text())
-        runs = []
-        for path in o["delays"][:n]:
-            meta = read_provenance(path)
-            runs.append((int(meta["seed"]), Path(path)))
-            if meta.get("config", {}).get("errors", {}).get("uncalibrated_form", "none") != "none":
-                raise ValueError(f"{path}: simulated with an uncalibrated error; σ_u = 0 needed")
-        return sdir, ssum, runs
+        return _given_inputs(o, n)
     sdir, ssum = ensure_schedule(cfg, seed, out / "schedule")
     runs = []
     for k in range(n):
@@ -428,6 +419,33 @@ def _seed_inputs(cfg, out, seed, o, common) -> tuple[Path, dict, list[tuple[int,
             overwrite=o["overwrite"], **common,
         )  # fmt: skip
         runs.append((seed + k, run_dir / "delays.parquet"))
+    return sdir, ssum, runs
+
+
+def _given_inputs(o: dict, n: int) -> tuple[Path, dict, list[tuple[int, Path]]]:
+    """The ``schedule`` and ``delays`` options, checked: each file made from that schedule,
+    without the uncalibrated error, its seed from its provenance."""
+    import tomllib
+
+    from fullsim.mission.delayfile import validate_against_schedule
+    from fullsim.mission.io import read_parquet, read_provenance
+    from fullsim.mission.schedule import read_schedule, schedule_digest
+
+    sdir = Path(o["schedule"])
+    if not (sdir / "summary.json").is_file():
+        raise ValueError(f"study option schedule = {str(sdir)!r}: not a schedule directory")
+    ssum = json.loads((sdir / "summary.json").read_text())
+    digest, obs = schedule_digest(sdir), read_schedule(sdir)["obs_apriori"]
+    runs = []
+    for path in o["delays"][:n]:
+        meta = read_provenance(path)
+        errors = tomllib.loads(meta.get("config_toml") or "").get("errors", {})
+        if errors.get("uncalibrated_form", "none") != "none" and errors.get(
+            "uncalibrated_sigma_m", 0.0
+        ):
+            raise ValueError(f"{path}: simulated with an uncalibrated error; σ_u = 0 is needed")
+        validate_against_schedule(read_parquet(path), obs, meta, digest)
+        runs.append((int(meta["seed"]), Path(path)))
     return sdir, ssum, runs
 
 
@@ -538,6 +556,8 @@ def _run_knee(cfg: Config, out_dir, seed: int, common: dict, o: dict) -> dict[st
         "seed": seed,
         "seeds": [s for s, _ in runs],
         "law": "sigma_catalog = sigma0 * sqrt(1 + (sigma_u / sigma_k)^2), sigma0 shared",
+        "sigma0_uas": fits[str(runs[0][0])]["sigma0_uas"],
+        "sigma0_err_uas": fits[str(runs[0][0])]["sigma0_err_uas"],
         "fits": fits,
         "cases": table.to_dict(orient="records"),
         "options": o,

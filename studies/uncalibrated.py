@@ -33,8 +33,11 @@ Options (``[study]`` table of the study file, or keyword arguments):
   configuration, seed or code version (otherwise they are refused).
 - ``check`` table: ``enabled`` (true), ``sigma_u_nm`` (1.5), ``batch`` (64 observations per
   full-simulator task), ``config`` (configuration overrides, by section, that define the check
-  scale; empty: the main scale).  The check runs the full simulator and the surrogate on the
-  check schedule, with σ_u = 0 and σ_u = ``check.sigma_u_nm`` for each form.
+  scale; empty: the main scale), ``n_seeds`` (1: noise realisations per fidelity, seeds
+  ``seed, seed + 1, ...``; with two or more the full-minus-fast difference is compared with its
+  measured seed-to-seed scatter, see :func:`_full_vs_fast`).  The check runs the full
+  simulator and the surrogate on the check schedule, with σ_u = 0 and σ_u =
+  ``check.sigma_u_nm`` for each form.
 
 Choices where the model leaves room (also for docs/model.md):
 
@@ -106,7 +109,7 @@ DEFAULTS: dict[str, Any] = {
     "batch": 256,
     "device": "cpu",
     "overwrite": False,
-    "check": {"enabled": True, "sigma_u_nm": 1.5, "batch": 64, "config": {}},
+    "check": {"enabled": True, "sigma_u_nm": 1.5, "batch": 64, "config": {}, "n_seeds": 1},
 }
 # Catalog-error columns copied from a grid fit's summary into the results table.
 _ERR_KEYS = (
@@ -332,6 +335,13 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
         "uncal_rms_nm": float(np.sqrt(np.mean(term**2)) * 1e9),
         "delay_err_tile_rms_nm": float(np.sqrt(np.mean(resid[used] ** 2)) * 1e9),
         "delay_err_tile_chi2_reduced": float(np.sum((resid[used] / sigma[used]) ** 2) / dof),
+        # The same with the grid fit's weights (formal error and excess noise in quadrature).
+        "delay_err_tile_chi2_reduced_eff": float(
+            np.sum(resid[used] ** 2 / (sigma[used] ** 2 + sol.excess_noise_m**2)) / dof
+        ),
+        "delay_err_tile_chi2_se": math.sqrt(2.0 / dof),
+        "excess_noise_nm": sol.excess_noise_m * 1e9,
+        "chi2_reduced_formal": sol.chi2_reduced_formal,
         "n_obs_flagged": int(fit["n_obs_flagged"]),
     }
     return pd.DataFrame([row])
@@ -352,8 +362,9 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
     forms = list(o["forms"])
     if not forms or any(f not in FORMS for f in forms) or len(set(forms)) != len(forms):
         raise ValueError(f"study option forms = {forms!r}: distinct values among {FORMS}")
-    if not (isinstance(o["n_seeds"], int) and 1 <= o["n_seeds"] <= 100):
-        raise ValueError(f"study option n_seeds = {o['n_seeds']!r}: an integer from 1 to 100")
+    for key, val in (("n_seeds", o["n_seeds"]), ("check.n_seeds", o["check"]["n_seeds"])):
+        if not (isinstance(val, int) and 1 <= val <= 100):
+            raise ValueError(f"study option {key} = {val!r}: an integer from 1 to 100")
     if o["fidelity"] not in ("fast", "full"):
         raise ValueError(f"study option fidelity = {o['fidelity']!r}: 'fast' or 'full'")
     for key, val in (("batch", o["batch"]), ("check.batch", o["check"]["batch"])):
@@ -599,12 +610,20 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
         t = time.perf_counter()
         csdir, csum = ensure_schedule(ccfg, seed, out / "check" / "schedule")
         sw.timings["check_schedule_s"] = time.perf_counter() - t
-        for fid, batch in (("full", check["batch"]), ("fast", o["batch"])):
-            delays, sha = sw.simulate("check", ccfg, fid, seed, csdir, batch)
-            sw.add_points("check", ccfg, fid, seed, csdir, delays, sha, [0.0, check["sigma_u_nm"]])
+        for cs in range(seed, seed + check["n_seeds"]):
+            for fid, batch in (("full", check["batch"]), ("fast", o["batch"])):
+                delays, sha = sw.simulate("check", ccfg, fid, cs, csdir, batch)
+                sw.add_points(
+                    "check", ccfg, fid, cs, csdir, delays, sha, [0.0, check["sigma_u_nm"]]
+                )
         csweep, crows = sw.grid_fits(out / "check" / "sweep", "check grid fits")
         rows = pd.concat([rows, crows], ignore_index=True)
-    agg, err_info = _aggregate(rows)
+    # Each scale's points get their own data errors (the check may have more seeds).
+    agg, err_info = _aggregate(rows[rows["scale"] == "main"])
+    check_err_info = None
+    if (rows["scale"] == "check").any():
+        cagg, check_err_info = _aggregate(rows[rows["scale"] == "check"])
+        agg = pd.concat([agg, cagg], ignore_index=True)
     main = agg[(agg["scale"] == "main")].reset_index(drop=True)
     fits = _fits(main, o["forms"])
     table = _results_table(rows, o["forms"], fits["joint"])
@@ -618,7 +637,9 @@ def _run(cfg, ccfg, out_dir, seed, scheduler, n_workers, progress, o, scheduler_
             scale=_scale_info(ccfg, csum, "full"),
             sigma_u_nm=check["sigma_u_nm"],
             points=_point_list(chk, o["forms"], fits),
-            full_vs_fast=_full_vs_fast(chk),
+            full_vs_fast=_full_vs_fast(chk, rows[rows["scale"] == "check"]),
+            n_seeds=check["n_seeds"],
+            data_errors=check_err_info,
             sweep={"n_tasks": csweep.n_tasks, "n_skipped": csweep.n_skipped},
         )
     plot = plot_uncalibrated(
@@ -705,21 +726,45 @@ def _point_list(a: pd.DataFrame, forms: list[str], fits: dict) -> list[dict[str,
     return sorted(recs, key=lambda d: (d["form"], d["sigma_u_nm"]))
 
 
-def _full_vs_fast(chk: pd.DataFrame) -> list[dict[str, Any]]:
-    """The check's full-simulator points against the surrogate's, per form and σ_u."""
+def _full_vs_fast(chk: pd.DataFrame, rows: pd.DataFrame) -> list[dict[str, Any]]:
+    """The check's full-simulator points against the surrogate's, per form and σ_u.
+
+    With one seed the difference is compared with the analytic SE of the two points.  With
+    several, each seed gives a paired difference (the same network and truth, independent
+    noise in the two fidelities): the mean difference is compared with its measured SE, the
+    seed-to-seed scatter of the differences over √n_seeds.
+    """
     comp = []
     fast = chk[chk["fidelity"] == "fast"].set_index(["form", "sigma_u_nm"])
     for _, r in chk[chk["fidelity"] == "full"].iterrows():
         f = fast.loc[(r["form"], r["sigma_u_nm"])]
-        se = math.hypot(r["err_pos_err_uas"], f["err_pos_err_uas"])
-        comp.append(
-            {
-                "form": r["form"],
-                "sigma_u_nm": r["sigma_u_nm"],
-                "full_err_pos_uas": r["err_pos_uas"],
-                "fast_err_pos_uas": f["err_pos_uas"],
-                "full_over_fast": r["err_pos_uas"] / f["err_pos_uas"],
-                "difference_over_se": (r["err_pos_uas"] - f["err_pos_uas"]) / se,
-            }
-        )
+        sel = rows[(rows["form"] == r["form"]) & (rows["sigma_u_nm"] == r["sigma_u_nm"])]
+        per = sel.pivot_table(index="seed", columns="fidelity", values="err_pos_uas").dropna()
+        rec = {
+            "form": r["form"],
+            "sigma_u_nm": r["sigma_u_nm"],
+            "full_err_pos_uas": r["err_pos_uas"],
+            "fast_err_pos_uas": f["err_pos_uas"],
+            "full_over_fast": r["err_pos_uas"] / f["err_pos_uas"],
+            "n_seeds": len(per),
+        }
+        if len(per) >= 2:
+            d = (per["full"] - per["fast"]).to_numpy()
+            se = float(np.std(d, ddof=1) / math.sqrt(len(d)))
+            rec.update(
+                difference_uas=float(np.mean(d)),
+                difference_se_uas=se,
+                difference_se_from="seed scatter of the paired differences",
+                full_seed_sd_uas=float(per["full"].std(ddof=1)),
+                fast_seed_sd_uas=float(per["fast"].std(ddof=1)),
+            )
+        else:
+            se = math.hypot(r["err_pos_err_uas"], f["err_pos_err_uas"])
+            rec.update(
+                difference_uas=float(r["err_pos_uas"] - f["err_pos_uas"]),
+                difference_se_uas=se,
+                difference_se_from="err_pos / sqrt(2 n_stars) of each point",
+            )
+        rec["difference_over_se"] = rec["difference_uas"] / rec["difference_se_uas"]
+        comp.append(rec)
     return comp
