@@ -170,7 +170,12 @@ def run(
         str | None, typer.Option("--tiles", help="Tile selection, e.g. 0-9,15 (default: all).")
     ] = None,
     device: Annotated[str, typer.Option("--device", help="cpu or cuda.")] = "cpu",
-    batch: Annotated[int, typer.Option("--batch", help="Observations per batch.")] = 64,
+    batch: Annotated[
+        int | None,
+        typer.Option(
+            "--batch", help="Observations per batch (default: 512 on a CPU, 4096 on a GPU)."
+        ),
+    ] = None,
     diagnostics: Annotated[
         bool, typer.Option("--diagnostics", help="Also write readouts/closure/fringes tables.")
     ] = False,

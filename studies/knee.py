@@ -36,7 +36,8 @@ Options (``[study]`` table):
 - ``seeds`` (1) simulator seeds ``seed, seed + 1, ...`` for every case; ``anchor_seeds`` (3):
   seeds for the two anchor cases (the model §15.1 definitions: ``field-mission-gauss-l0.1`` and
   ``cubic-radius``), whose seed-to-seed scatter of σ_k is reported.
-- ``fidelity`` ("fast"), ``batch`` (512), ``device`` ("cpu"), ``overwrite`` (false).
+- ``fidelity`` ("fast"), ``batch`` (default :func:`studies.mission.default_batch`), ``device``
+  ("cpu"), ``overwrite`` (false).
 - ``delays`` ([]): existing σ_u = 0 delay files, one per seed in order, with ``schedule`` (the
   schedule folder they were made from): the simulations are then read instead of run (their
   provenance is checked against the schedule and the seed).
@@ -82,7 +83,7 @@ DEFAULTS: dict[str, Any] = {
     "seeds": 1,
     "anchor_seeds": 3,
     "fidelity": "fast",
-    "batch": 512,
+    "batch": None,
     "device": "cpu",
     "overwrite": False,
     "delays": [],
@@ -395,7 +396,7 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
             raise ValueError(f"study option {key} = {o[key]!r}: an integer from 1 to 100")
     if o["fidelity"] not in ("fast", "full"):
         raise ValueError(f"study option fidelity = {o['fidelity']!r}: 'fast' or 'full'")
-    if not (isinstance(o["batch"], int) and o["batch"] >= 1):
+    if not (o["batch"] is None or (isinstance(o["batch"], int) and o["batch"] >= 1)):
         raise ValueError(f"study option batch = {o['batch']!r}: a positive integer")
     if not isinstance(o["delays"], list) or (o["delays"] and not o["schedule"]):
         raise ValueError("study option delays: a list of delay files, given with schedule")

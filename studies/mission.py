@@ -136,6 +136,22 @@ def mission_task(task: TaskSpec) -> pd.DataFrame:
     return df
 
 
+#: Observations per runner task when none is given, per (fidelity, device).  Measured on the
+#: 2-core development machine (benchmarks/README.md, "Default batch"): the full simulator's
+#: campaign of the uncalibrated-delay check took 852 s at 512 against 2066 s at 64, with
+#: bit-identical delays (every observation has its own streams); the surrogate gains from 64
+#: to 512 too and levels off above.  On a GPU larger batches amortise the kernel launches;
+#: 4096 there is a starting point, not a measurement.
+DEFAULT_BATCH = {("full", "cpu"): 512, ("fast", "cpu"): 512, ("full", "cuda"): 4096,
+                 ("fast", "cuda"): 4096}  # fmt: skip
+
+
+def default_batch(fidelity: str, device: str = "cpu") -> int:
+    """The batch a run uses when none is given (:data:`DEFAULT_BATCH`)."""
+    kind = "cuda" if str(device).startswith("cuda") else "cpu"
+    return DEFAULT_BATCH.get((fidelity, kind), 512)
+
+
 def run_mission(
     cfg: Config,
     seed: int,
@@ -144,7 +160,7 @@ def run_mission(
     out_dir: str | Path,
     tiles: np.ndarray | None = None,
     device: str = "cpu",
-    batch: int = 64,
+    batch: int | None = None,
     diagnostics: bool = False,
     scheduler: str | None = None,
     n_workers: int | None = None,
@@ -167,8 +183,8 @@ def run_mission(
         Tile ids to run (default: all).
     device : str
         Torch device of the kernels (``cpu`` or ``cuda``).
-    batch : int
-        Observations per batch (one runner task each).
+    batch : int, optional
+        Observations per batch (one runner task each); default :func:`default_batch`.
     diagnostics : bool
         Also write ``readouts.parquet``, ``closure.parquet`` and ``fringes.parquet`` (in-process).
     scheduler : str, optional
@@ -188,6 +204,8 @@ def run_mission(
     """
     if fidelity not in FIDELITIES:
         raise ValueError(f"--fidelity {fidelity!r}: allowed {', '.join(FIDELITIES)}")
+    if batch is None:
+        batch = default_batch(fidelity, device)
     if batch < 1 or batch > 100_000:
         raise ValueError(f"--batch {batch}: must be between 1 and 100000")
     _check_device(device)

@@ -27,17 +27,18 @@ Options (``[study]`` table of the study file, or keyword arguments):
 - ``n_seeds`` (1): simulator seeds ``seed, seed + 1, ...`` on the same schedule (another
   realisation of every instrument error, the random field included; the sky and the schedule
   stay those of ``seed``).
-- ``fidelity`` ("fast"): the simulator of the sweep; ``batch`` (256) observations per task;
+- ``fidelity`` ("fast"): the simulator of the sweep; ``batch`` observations per task
+  (default :func:`studies.mission.default_batch`);
   ``device`` ("cpu").
 - ``overwrite`` (false): discard earlier runs in the output directory made with another
   configuration, seed or code version (otherwise they are refused).
-- ``check`` table: ``enabled`` (true), ``sigma_u_nm`` (1.5), ``batch`` (64 observations per
-  full-simulator task), ``config`` (configuration overrides, by section, that define the check
-  scale; empty: the main scale), ``n_seeds`` (1: noise realisations per fidelity, seeds
-  ``seed, seed + 1, ...``; with two or more the full-minus-fast difference is compared with its
-  measured seed-to-seed scatter, see :func:`_full_vs_fast`).  The check runs the full
-  simulator and the surrogate on the check schedule, with σ_u = 0 and σ_u =
-  ``check.sigma_u_nm`` for each form.
+- ``check`` table: ``enabled`` (true), ``sigma_u_nm`` (1.5), ``batch`` (observations per
+  full-simulator task, default as ``batch``), ``config`` (configuration overrides, by section,
+  that define the check scale; empty: the main scale), ``n_seeds`` (1: noise realisations per
+  fidelity, seeds ``seed, seed + 1, ...``; with two or more the full-minus-fast difference is
+  compared with its measured seed-to-seed scatter, see :func:`_full_vs_fast`).  The check
+  runs the full simulator and the surrogate on the check schedule, with σ_u = 0 and
+  σ_u = ``check.sigma_u_nm`` for each form.
 
 Choices where the model leaves room (also for docs/model.md):
 
@@ -106,10 +107,10 @@ DEFAULTS: dict[str, Any] = {
     "forms": list(FORMS),
     "n_seeds": 1,
     "fidelity": "fast",
-    "batch": 256,
+    "batch": None,
     "device": "cpu",
     "overwrite": False,
-    "check": {"enabled": True, "sigma_u_nm": 1.5, "batch": 64, "config": {}, "n_seeds": 1},
+    "check": {"enabled": True, "sigma_u_nm": 1.5, "batch": None, "config": {}, "n_seeds": 1},
 }
 # Catalog-error columns copied from a grid fit's summary into the results table.
 _ERR_KEYS = (
@@ -368,7 +369,7 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
     if o["fidelity"] not in ("fast", "full"):
         raise ValueError(f"study option fidelity = {o['fidelity']!r}: 'fast' or 'full'")
     for key, val in (("batch", o["batch"]), ("check.batch", o["check"]["batch"])):
-        if not (isinstance(val, int) and val >= 1):
+        if not (val is None or (isinstance(val, int) and val >= 1)):
             raise ValueError(f"study option {key} = {val!r}: a positive integer")
     cs = o["check"]["sigma_u_nm"]
     if not (isinstance(cs, (int, float)) and cs > 0):
