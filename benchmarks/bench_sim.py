@@ -9,6 +9,24 @@ the baseline of the ratios.  Surrogate: observation-steps per second per core at
 100 ms at batch 512, the speed-up over the full simulator in simulated observation time, and
 the projected wall time of the nominal campaign on this machine's cores (workers × 1 thread).
 Every figure comes from one run of this script, so the ratios compare like with like.
+
+Floor.  The same run measures the primitive costs on the same device and thread count (one
+torch thread): a Poisson variate at mean 30 (the cheapest of numpy's generator, torch.poisson
+and the project's exact inversion ``poisson_from_normal`` with its normal), a standard normal
+(numpy's generator, as the keyed streams draw them), a float64 cosine and one elementwise
+multiply-add, each on 10⁶ elements.  The floor of a simulator is the work no implementation can
+avoid, counted from the model (``--device cuda`` counts the same):
+
+- full simulator, per observation-millisecond: 2 guides × n_bins × n_cells Poisson variates and
+  as many readout normals (the guides are read every ms), the science interferometer's
+  n_bins × n_cells of each every N_co ms (N_co = 1 is counted: the bright case), 38 + 3 + 1
+  metrology normals, and 3 × n_bins × n_cells cosines of the expected fringes (one per cell per
+  millisecond: the sub-step phases of a cell come from one cosine by the addition theorem);
+- surrogate, per observation-step: its normals only (38 gauges, 3 delay lines, 1 roll, 3
+  white-light errors and 41 walk knots every 100 ms); the vibration sinusoids can be advanced
+  by recurrence and everything else is a few elementwise operations.
+
+Each simulator's throughput is reported as the fraction floor time / measured time.
 """
 
 from __future__ import annotations
@@ -45,14 +63,76 @@ def _time(fn, repeat=1):
     return best, res
 
 
+def _ns_per_element(fn, n: int = 1_000_000, repeat: int = 5) -> float:
+    fn(n)  # warm-up
+    best, _ = _time(lambda: fn(n), repeat)
+    return 1e9 * best / n
+
+
+def primitive_costs(device: str = "cpu") -> dict:
+    """ns per element of the primitives of the floor (see the module docstring)."""
+    from fullsim.white import poisson_from_normal
+
+    dev = torch.device(device)
+    rng = np.random.default_rng(0)
+    x = torch.rand(1_000_000, dtype=torch.float64, device=dev)
+    mu = torch.full((1_000_000,), 30.0, dtype=torch.float64, device=dev)
+    sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
+
+    def timed(f):
+        def g(n):
+            out = f(n)
+            sync()
+            return out
+
+        return g
+
+    out = {
+        "normal_numpy": _ns_per_element(lambda n: rng.standard_normal(n)),
+        "normal_torch": _ns_per_element(
+            timed(lambda n: torch.randn(n, dtype=torch.float64, device=dev))
+        ),
+        "poisson_numpy": _ns_per_element(lambda n: rng.poisson(30.0, n)),
+        "poisson_torch": _ns_per_element(timed(lambda n: torch.poisson(mu[:n]))),
+        "poisson_inversion": _ns_per_element(
+            timed(
+                lambda n: poisson_from_normal(
+                    mu[:n], torch.randn(n, dtype=torch.float64, device=dev)
+                )
+            )
+        ),  # fmt: skip
+        "cos": _ns_per_element(timed(lambda n: torch.cos(x[:n]))),
+        "fma": _ns_per_element(timed(lambda n: x[:n] * 1.0000001 + 0.5)),
+    }
+    out["normal"] = min(out["normal_numpy"], out["normal_torch"])
+    out["poisson"] = min(out["poisson_numpy"], out["poisson_torch"], out["poisson_inversion"])
+    return out
+
+
+def floors_ns(cfg, prim: dict, tau_ms: float) -> dict:
+    """Floor time of one full-simulator observation-ms and one surrogate step at ``tau_ms``."""
+    ins = cfg.instrument
+    cells = ins.n_bins * ins.substeps
+    full = (
+        (2 + 1) * cells * (prim["poisson"] + prim["normal"])
+        + 42 * prim["normal"]
+        + 3 * cells * prim["cos"]
+    )
+    walk_per_step = 41.0 * tau_ms / 100.0 if tau_ms < 100 else 41.0
+    fast = (38 + 3 + 1 + 3 + walk_per_step) * prim["normal"]
+    return {"full_ns_per_obs_ms": full, "fast_ns_per_obs_step": fast}
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter spans (a smoke run)")
     ap.add_argument("--span-s", type=float, default=None, help="integration per observation, s")
     ap.add_argument("--batches", default="1,64,512", help="fullsim batch sizes")
     ap.add_argument("--fast-batch", type=int, default=512, help="surrogate batch size")
+    ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--out", default="benchmarks/sim_results.json")
     args = ap.parse_args()
+    dev = args.device
     torch.set_num_threads(1)
     span = args.span_s or (0.3 if args.quick else 1.0)
     base = load_config("configs/nominal.toml")
@@ -73,17 +153,25 @@ def main() -> None:
             "loadavg_start": os.getloadavg(),
         },
         "span_s": span,
+        "device": dev,
+        "primitives_ns": primitive_costs(dev),
         "full": {},
         "fast": {},
     }
+    prim = results["primitives_ns"]
+    print("primitives (ns/element): " + ", ".join(f"{k} {v:.1f}" for k, v in prim.items()))
+    floor_full = floors_ns(cfg, prim, 10.0)["full_ns_per_obs_ms"]
     for b in batches:
         rt, ra, gm = _rows(sched, b)
-        simulate_batch(cfg, 1, rt.iloc[:1], ra.iloc[:1], gm[:1])  # warm-up
-        dt, res = _time(lambda rt=rt, ra=ra, gm=gm: simulate_batch(cfg, 1, rt, ra, gm))
+        simulate_batch(cfg, 1, rt.iloc[:1], ra.iloc[:1], gm[:1], device=dev)  # warm-up
+        dt, res = _time(lambda rt=rt, ra=ra, gm=gm: simulate_batch(cfg, 1, rt, ra, gm, device=dev))
         rate = res.obs_ms / dt
-        results["full"][str(b)] = {"obs_ms": res.obs_ms, "wall_s": dt, "obs_ms_per_s": rate}
+        frac = floor_full * 1e-9 * rate
+        results["full"][str(b)] = {"obs_ms": res.obs_ms, "wall_s": dt, "obs_ms_per_s": rate,
+                                   "fraction_of_floor": frac}  # fmt: skip
         print(f"fullsim batch {b:4d}: {res.obs_ms:8d} obs-ms in {dt:7.2f} s -> "
-              f"{rate:9.0f} obs-ms/s per core", flush=True)  # fmt: skip
+              f"{rate:9.0f} obs-ms/s per core, {frac:.2f} of the floor "
+              f"({floor_full / 1e3:.1f} µs per obs-ms)", flush=True)  # fmt: skip
     ref = results["full"][str(batches[0])]["obs_ms_per_s"]
     best_b = max(results["full"], key=lambda k: results["full"][k]["obs_ms_per_s"])
     for v in results["full"].values():
@@ -97,9 +185,12 @@ def main() -> None:
             fastsim={"step_ms": float(tau)}, schedule={"integration_s": 3.0 if args.quick else 30.0}
         )
         rt, ra, gm = _rows(sched, args.fast_batch)
-        simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2])
-        dt, res = _time(lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm))
+        simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2], device=dev)
+        dt, res = _time(
+            lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm, device=dev)
+        )
         rate = res.obs_ms / dt
+        floor_fast = floors_ns(cfg, prim, float(tau))["fast_ns_per_obs_step"]
         steps_per_obs = res.obs_ms / len(rt)
         nominal_steps = n_obs_nominal * (30000 // tau + max(1, -(-50 // tau)))
         cores = os.cpu_count() or 1
@@ -115,11 +206,22 @@ def main() -> None:
             "nominal_obs": n_obs_nominal,
             "nominal_steps": nominal_steps,
             "projected_nominal_wall_s": nominal_steps / (rate * cores),
+            "floor_ns_per_obs_step": floor_fast,
+            "fraction_of_floor": floor_fast * 1e-9 * rate,
         }
         print(f"fastsim tau {tau:3d} ms, batch {len(rt)}: {rate:9.0f} obs-steps/s per core; "
               f"nominal campaign projected {nominal_steps / (rate * cores) / 60:.1f} min on "
               f"{cores} cores; {sim_ms_per_s / results['full'][best_b]['obs_ms_per_s']:.0f}x "
-              "fullsim in simulated time", flush=True)  # fmt: skip
+              f"fullsim in simulated time; {floor_fast * 1e-9 * rate:.2f} of the floor "
+              f"({floor_fast:.0f} ns per step)", flush=True)  # fmt: skip
+    # The nominal full-simulator campaign on this device (one process, best batch).
+    full_obs_ms = n_obs_nominal * (30_000 + cfg.instrument.lead_in_ms)
+    best_rate = results["full"][best_b]["obs_ms_per_s"]
+    workers = 1 if dev.startswith("cuda") else (os.cpu_count() or 1)
+    results["projected_nominal_fullsim_wall_s"] = full_obs_ms / (best_rate * workers)
+    hours = full_obs_ms / (best_rate * workers) / 3600
+    unit = "GPU" if dev.startswith("cuda") else "core(s)"
+    print(f"nominal full-simulator campaign projected {hours:.1f} h on {workers} {unit}")
     results["machine"]["loadavg_end"] = os.getloadavg()
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
