@@ -353,12 +353,14 @@ def knee_point_task(task: TaskSpec) -> pd.DataFrame:
     t0 = time.perf_counter()
     zero = not p["error_path"]
     g = cfg.gridfit
-    sol = solve(
-        delays, sched["catalog_apriori"], float(sched["meta"]["t_ref_s"]), sched["obs_apriori"],
-        baseline_length=g.baseline_length, tolerance_uas=g.tolerance_uas,
-        max_iterations=g.max_iterations, excess_noise=g.excess_noise, formal_errors=zero,
-        diagnostics=False,
-    )  # fmt: skip
+    args = (delays, sched["catalog_apriori"], float(sched["meta"]["t_ref_s"]), sched["obs_apriori"])
+    kw = dict(baseline_length=g.baseline_length, tolerance_uas=g.tolerance_uas,
+              max_iterations=g.max_iterations, diagnostics=False)  # fmt: skip
+    # Every point of the law is fitted with weights 1/σ² (all points alike: with the grid's
+    # equal magnitudes an excess noise would change the weights by a common factor only, and
+    # the estimates not at all); the σ_u = 0 point is also fitted with the excess noise, for
+    # the honest formal errors it reports.
+    sol = solve(*args, excess_noise=False, formal_errors=zero, **kw)
     if not sol.success:
         raise RuntimeError(f"grid fit of {p['label']} did not converge: {sol.message}")
     _, sc = catalog_table(sol, sched["catalog_true"], sched["catalog_apriori"])
@@ -369,13 +371,24 @@ def knee_point_task(task: TaskSpec) -> pd.DataFrame:
         "err_lat_uas": sc["err_lat_uas"],
         "err_plx_uas": sc["err_plx_uas"],
         "err_pos_se_uas": sc["err_pos_uas"] / math.sqrt(2.0 * sol.n_stars),
-        "actual_over_formal_pos": sc.get("actual_over_formal_pos", float("nan")),
-        "excess_noise_nm": sol.excess_noise_m * 1e9,
-        "chi2_reduced_formal": sol.chi2_reduced_formal,
+        "chi2_reduced_formal": sol.chi2_reduced,
+        "actual_over_formal_pos_no_excess": sc.get("actual_over_formal_pos", float("nan")),
         "n_stars": sol.n_stars,
         "n_observations": sol.n_observations,
-        "fit_s": time.perf_counter() - t0,
+        # Filled for the σ_u = 0 point (every part holds the same columns).
+        "excess_noise_nm": float("nan"),
+        "actual_over_formal_pos": float("nan"),
+        "err_pos_uas_with_excess": float("nan"),
     }
+    if zero and g.excess_noise:
+        sol_e = solve(*args, excess_noise=True, formal_errors=True, **kw)
+        _, sc_e = catalog_table(sol_e, sched["catalog_true"], sched["catalog_apriori"])
+        row.update(
+            excess_noise_nm=sol_e.excess_noise_m * 1e9,
+            actual_over_formal_pos=sc_e["actual_over_formal_pos"],
+            err_pos_uas_with_excess=sc_e["err_pos_uas"],
+        )
+    row["fit_s"] = time.perf_counter() - t0
     return pd.DataFrame([row])
 
 
