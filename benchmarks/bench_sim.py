@@ -123,6 +123,44 @@ def floors_ns(cfg, prim: dict, tau_ms: float) -> dict:
     return {"full_ns_per_obs_ms": full, "fast_ns_per_obs_step": fast}
 
 
+def _bench_fast(args, cfg, sched, prim, dev, results, best_b, n_obs_nominal) -> None:
+    """The surrogate at τ = 10 and 100 ms: throughput, floor fraction, projected campaign."""
+    for tau in (10, 100):
+        fcfg = cfg.with_overrides(
+            fastsim={"step_ms": float(tau)}, schedule={"integration_s": 3.0 if args.quick else 30.0}
+        )
+        rt, ra, gm = _rows(sched, args.fast_batch)
+        simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2], device=dev)
+        dt, res = _time(
+            lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm, device=dev)
+        )
+        rate = res.obs_ms / dt
+        floor_fast = floors_ns(cfg, prim, float(tau))["fast_ns_per_obs_step"]
+        steps_per_obs = res.obs_ms / len(rt)
+        nominal_steps = n_obs_nominal * (30000 // tau + max(1, -(-50 // tau)))
+        cores = os.cpu_count() or 1
+        # Simulated observation time per wall second, relative to fullsim's best batch.
+        sim_ms_per_s = rate * tau
+        results["fast"][str(tau)] = {
+            "obs_steps": res.obs_ms,
+            "steps_per_obs": steps_per_obs,
+            "wall_s": dt,
+            "obs_steps_per_s": rate,
+            "simulated_obs_ms_per_s": sim_ms_per_s,
+            "speedup_over_fullsim_best": sim_ms_per_s / results["full"][best_b]["obs_ms_per_s"],
+            "nominal_obs": n_obs_nominal,
+            "nominal_steps": nominal_steps,
+            "projected_nominal_wall_s": nominal_steps / (rate * cores),
+            "floor_ns_per_obs_step": floor_fast,
+            "fraction_of_floor": floor_fast * 1e-9 * rate,
+        }
+        print(f"fastsim tau {tau:3d} ms, batch {len(rt)}: {rate:9.0f} obs-steps/s per core; "
+              f"nominal campaign projected {nominal_steps / (rate * cores) / 60:.1f} min on "
+              f"{cores} cores; {sim_ms_per_s / results['full'][best_b]['obs_ms_per_s']:.0f}x "
+              f"fullsim in simulated time; {floor_fast * 1e-9 * rate:.2f} of the floor "
+              f"({floor_fast:.0f} ns per step)", flush=True)  # fmt: skip
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter spans (a smoke run)")
@@ -180,40 +218,7 @@ def main() -> None:
 
     nominal = make_schedule(base)
     n_obs_nominal = len(nominal.obs_true)
-    for tau in (10, 100):
-        fcfg = cfg.with_overrides(
-            fastsim={"step_ms": float(tau)}, schedule={"integration_s": 3.0 if args.quick else 30.0}
-        )
-        rt, ra, gm = _rows(sched, args.fast_batch)
-        simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2], device=dev)
-        dt, res = _time(
-            lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm, device=dev)
-        )
-        rate = res.obs_ms / dt
-        floor_fast = floors_ns(cfg, prim, float(tau))["fast_ns_per_obs_step"]
-        steps_per_obs = res.obs_ms / len(rt)
-        nominal_steps = n_obs_nominal * (30000 // tau + max(1, -(-50 // tau)))
-        cores = os.cpu_count() or 1
-        # Simulated observation time per wall second, relative to fullsim's best batch.
-        sim_ms_per_s = rate * tau
-        results["fast"][str(tau)] = {
-            "obs_steps": res.obs_ms,
-            "steps_per_obs": steps_per_obs,
-            "wall_s": dt,
-            "obs_steps_per_s": rate,
-            "simulated_obs_ms_per_s": sim_ms_per_s,
-            "speedup_over_fullsim_best": sim_ms_per_s / results["full"][best_b]["obs_ms_per_s"],
-            "nominal_obs": n_obs_nominal,
-            "nominal_steps": nominal_steps,
-            "projected_nominal_wall_s": nominal_steps / (rate * cores),
-            "floor_ns_per_obs_step": floor_fast,
-            "fraction_of_floor": floor_fast * 1e-9 * rate,
-        }
-        print(f"fastsim tau {tau:3d} ms, batch {len(rt)}: {rate:9.0f} obs-steps/s per core; "
-              f"nominal campaign projected {nominal_steps / (rate * cores) / 60:.1f} min on "
-              f"{cores} cores; {sim_ms_per_s / results['full'][best_b]['obs_ms_per_s']:.0f}x "
-              f"fullsim in simulated time; {floor_fast * 1e-9 * rate:.2f} of the floor "
-              f"({floor_fast:.0f} ns per step)", flush=True)  # fmt: skip
+    _bench_fast(args, cfg, sched, prim, dev, results, best_b, n_obs_nominal)
     # The nominal full-simulator campaign on this device (one process, best batch).
     full_obs_ms = n_obs_nominal * (30_000 + cfg.instrument.lead_in_ms)
     best_rate = results["full"][best_b]["obs_ms_per_s"]

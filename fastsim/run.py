@@ -25,7 +25,7 @@ import torch
 from fastsim.law import WhiteLightLaw, load_law
 from fullsim.batch import BatchResult, delay_table, prepare_batch
 from fullsim.dp import Processing, regularised_delay
-from fullsim.gen import gen_step
+from fullsim.gen import gen_block
 from fullsim.mission.config import Config
 from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS, metrology
 
@@ -43,6 +43,52 @@ def fast_steps(cfg: Config) -> tuple[int, int, int]:
             f"schedule.integration_s = {cfg.schedule.integration_s} s"
         )
     return tau, lead, integ
+
+
+#: Steps evaluated together (rounded to whole walk knots); 10 to 100 ran within the noise of
+#: each other at batch 512 and 10 ms (benchmarks/README.md).
+CHUNK_STEPS = 50
+
+
+def _chunk(su, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max):
+    """GEN, PERT and DP for the k steps from ``j0`` (normals ``z[name] [B, k, ...]``); returns
+    the regularised delays (minus nothing: every step) and their true values ``[B, k]``, and
+    raises ``clos_max`` in place."""
+    k = walk.shape[1]
+    g = gen_block(su.static, j0, k, su.geometry)
+    # PERT: the delay line sits on the true delay; measured = metrology + white light.
+    gauge_meas, line_meas, roll_meas = metrology(
+        su, g.gauge_m, g.delay_m[..., :3], g.roll_rad, walk, z["gauge"], z["line"], z["roll"],
+        white_scale=scale,
+    )  # fmt: skip
+    measured = line_meas + sig_wl[:, None] * z["white_light"]
+    d_exp = torch.empty_like(roll_meas)
+    first = 1 if proc.first else 0
+    if first:
+        d_exp[:, 0], closure = proc.step(gauge_meas[:, 0], measured[:, 0, 1:], roll_meas[:, 0])
+        torch.maximum(clos_max, closure, out=clos_max)
+    if k > first:
+        d_exp[:, first:], closure = proc.step_block(
+            gauge_meas[:, first:], measured[:, first:, 1:], roll_meas[:, first:]
+        )
+        torch.maximum(clos_max, closure.max(dim=1).values, out=clos_max)
+    # ⟨d_line,meas⟩ + δd_wl − ⟨d_expected⟩ over one step, then + B_reg·S_cat.
+    diff = (line_meas[..., 0] - d_exp) + sig_wl[:, None, 0] * z["white_light"][..., 0]
+    dreg = regularised_delay(diff, 0.0, su.breg_dot_scat[:, None])
+    return dreg, g.delay_m[..., 0] - g.delay_m[..., 3]
+
+
+def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk, dev):
+    """Walk values ``[B, k, 41]`` at the centres of steps ``j0 … j0 + k − 1``: the bridge is
+    advanced knot by knot (``z_walk[:, q]`` for the q-th knot of the block) as the step loop
+    would, each knot's steps interpolated at once."""
+    out = []
+    for q, a in enumerate(range(0, k, knot)):
+        j = j0 + a
+        walk.advance(min(j + knot, n_steps) * tau * 1e-3, z_walk[:, q])
+        steps = torch.arange(j, j0 + min(a + knot, k), dtype=torch.float64, device=dev)
+        out.append(walk.at_many((steps + 0.5) * tau * 1e-3))
+    return torch.cat(out, dim=1)
 
 
 def simulate_batch_fast(
@@ -100,37 +146,31 @@ def simulate_batch_fast(
     dreg = torch.zeros(B, integ, dtype=torch.float64, device=dev)
     true_reg = torch.zeros(B, integ, dtype=torch.float64, device=dev)
     clos_max = torch.zeros(B, dtype=torch.float64, device=dev)
-    # Walk knots every ~100 ms; normals drawn for ~1 s of steps at a time (fewer calls).
+    # Walk knots every ~100 ms; normals drawn for ~1 s of steps at a time (fewer calls), and
+    # the steps evaluated as tensors over time in chunks small enough to stay in cache: nothing
+    # in a step depends on the step before except the structure and attitude solutions'
+    # starting point, which Processing.step_block takes from the chunk's start (its notes
+    # give the accuracy).
     knot = max(1, WALK_KNOT_MS // tau)
-    per_block = knot * max(1, 1000 // (knot * tau))
+    chunk = knot * max(1, CHUNK_STEPS // knot)
+    # Each stream continues across draws, so the block length changes no number.
+    per_block = chunk * max(1, 1000 // (chunk * tau))
     nz = su.noise
     for j0 in range(0, n_steps, per_block):
         k = min(per_block, n_steps - j0)
-        z_gauge = nz.draw("gauge", (k, N_GAUGE))
-        z_line = nz.draw("line", (k, N_LINES))
-        z_roll = nz.draw("roll", (k,))
-        z_wl = nz.draw("white_light", (k, 3))
+        z = {name: nz.draw(name, (k, n)) for name, n in (("gauge", N_GAUGE), ("line", N_LINES))}
+        z["roll"] = nz.draw("roll", (k,))
+        z["white_light"] = nz.draw("white_light", (k, 3))
         z_walk = nz.draw("walk", (-(-k // knot), N_WALK))
-        for i in range(k):
-            j = j0 + i
-            if i % knot == 0:
-                t_knot = min(j + knot, n_steps) * tau * 1e-3
-                su.walk.advance(t_knot, z_walk[:, i // knot])
-            g = gen_step(su.static, j, su.geometry)
-            d_true = g.delay_m[:, 0, :3]
-            # PERT: the delay line sits on the true delay; measured = metrology + white light.
-            gauge_meas, line_meas, roll_meas = metrology(
-                su, g.gauge_m, d_true, g.roll_rad, su.walk.at((j + 0.5) * tau * 1e-3),
-                z_gauge[:, i], z_line[:, i], z_roll[:, i], white_scale=scale,
-            )  # fmt: skip
-            measured = line_meas + sig_wl * z_wl[:, i]
-            d_exp, closure = proc.step(gauge_meas, measured[:, 1:], roll_meas)
-            clos_max = torch.maximum(clos_max, closure)
-            if j >= lead:
-                # ⟨d_line,meas⟩ + δd_wl − ⟨d_expected⟩ over one step, then + B_reg·S_cat.
-                diff = (line_meas[:, 0] - d_exp) + sig_wl[:, 0] * z_wl[:, i, 0]
-                dreg[:, j - lead] = regularised_delay(diff, 0.0, su.breg_dot_scat)
-                true_reg[:, j - lead] = g.delay_m[:, 0, 0] - g.delay_m[:, 0, 3]
+        walk = _block_walk(su.walk, j0, k, knot, n_steps, tau, z_walk, dev)
+        for c0 in range(0, k, chunk):
+            sl = slice(c0, min(c0 + chunk, k))
+            d, t = _chunk(su, proc, j0 + c0, {n: v[:, sl] for n, v in z.items()}, walk[:, sl],
+                          sig_wl, scale, clos_max)  # fmt: skip
+            a = max(0, lead - j0 - c0)  # integration steps of the chunk start here
+            if a < d.shape[1]:
+                out = slice(j0 + c0 + a - lead, j0 + sl.stop - lead)
+                dreg[:, out], true_reg[:, out] = d[:, a:], t[:, a:]
     good = torch.ones(B, integ, dtype=torch.bool, device=dev)
     zeros = torch.zeros(B, dtype=torch.int64, device=dev)
     out = delay_table(su, dreg, good, true_reg.mean(-1), zeros, zeros, clos_max)

@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
+from fullsim.mission.spacecraft import small_rotation
 from fullsim.structure import AttitudeSolver, StructureSolver, baselines, expected_delay
 
 if TYPE_CHECKING:  # annotations only: fullsim.batch imports this module
@@ -223,3 +224,61 @@ class Processing:
             self.gain = self.attitude.gain(s_cat[:, 1:], base[:, 1:], self.angles)
         self.first = False
         return expected_delay(att.rotation, base[:, 0], s_cat[:, 0]), closure
+
+    def step_block(
+        self, gauge_meas_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor, n_iter: int = 2
+    ) -> tuple[Tensor, Tensor]:
+        """DP steps 1–4 for k steps at once (the surrogate, whose steps have no feedback).
+
+        Every step of the block is solved by ``n_iter`` Gauss–Newton iterations from the state
+        the block starts at (the last step before it), with the structure gain and the frozen
+        attitude gain of :meth:`step`.  Those iterations contract by ~10⁻⁴ (structure: the
+        design gain against the as-built Jacobian) and ~10⁻⁵ (attitude) while a block moves the
+        solution by nanometres and microradians, so two leave nothing above 10⁻¹⁵ m; the
+        one-iteration tracking of :meth:`step` lags the exact solution by ~10⁻¹³ m.  The first
+        step of an observation must go through :meth:`step` (it converges from the design).
+
+        Parameters
+        ----------
+        gauge_meas_m : Tensor[B, k, 38]
+        guide_meas_m : Tensor[B, k, 2]
+        roll_meas_rad : Tensor[B, k]
+        n_iter : int
+            Iterations per step from the block's starting state.
+
+        Returns
+        -------
+        d_expected_m, closure_rms_m : Tensor[B, k]
+        """
+        if self.first:
+            raise RuntimeError("the first step of an observation goes through step()")
+        gain_t = self.state.gain.transpose(-1, -2)
+        if gain_t.dim() != 2:
+            raise ValueError("step_block needs the shared structure gain (no relinearize)")
+        k = gauge_meas_m.shape[1]
+        # The gauge lengths about the block's start x₀, linearised: ℓ(x₀ + y) = ℓ(x₀) + J₀ y with
+        # an error |y⊥|²/2ℓ ~ 1e-18 m for the nanometre moves of a block (and one batched matmul
+        # per iteration instead of a norm of every gauge at every step).
+        x0 = self.state.positions_m
+        jac_t = self.solver.jacobian(x0).transpose(-1, -2)  # [B, 3N, M]
+        r = gauge_meas_m - self.solver.lengths(x0)[:, None]  # [B, k, M]
+        y = torch.zeros(*r.shape[:2], gain_t.shape[-1], dtype=r.dtype, device=r.device)
+        for _ in range(n_iter):
+            y = y + (r - y @ jac_t) @ gain_t
+        post = r - y @ jac_t
+        closure = torch.sqrt(torch.mean(post * post, dim=-1))
+        x = x0[:, None] + y.view(*y.shape[:2], *x0.shape[1:])
+        self.state = self.state._replace(positions_m=x[:, -1], lengths_m=None)
+        base = baselines(x, self.setup.geometry)  # [B, k, 3, 3]
+        s_cat = self.setup.s_cat_body
+        s_guide = s_cat[:, None, 1:]  # [B, 1, 2, 3]
+        a = self.angles[:, None].expand(-1, k, -1)
+        k_guide, k_roll = self.gain.guide[:, None], self.gain.roll[:, None]
+        for _ in range(n_iter):
+            model = ((s_guide @ small_rotation(a)) * base[:, :, 1:]).sum(-1)  # [B, k, 2]
+            step = (k_guide @ (guide_meas_m - model)[..., None])[..., 0]
+            a = a + (step + k_roll * (roll_meas_rad - a[..., 0])[..., None])
+        self.angles = a[:, -1]
+        rot = small_rotation(a)
+        d_exp = ((rot @ base[:, :, 0, :, None])[..., 0] * s_cat[:, None, 0]).sum(-1)
+        return d_exp, closure

@@ -31,6 +31,7 @@ __all__ = [
     "GenStatic",
     "GenOut",
     "gen_step",
+    "gen_block",
     "vibration_mean_factor",
     "vibration_interval_factor",
     "rotate_rows_small",
@@ -205,3 +206,39 @@ def gen_step(static: GenStatic, step: int, geometry: Geometry = SIM_CLASSIC) -> 
     base4 = torch.cat([base, base[:, :, :1]], dim=2)
     delay = (base4 * s_true).sum(-1)  # [B, S, 4]
     return GenOut(delay, gauges, ang[..., 0].mean(dim=1))
+
+
+def gen_block(static: GenStatic, j0: int, k: int, geometry: Geometry = SIM_CLASSIC) -> GenOut:
+    """Truth of the steps ``j0 … j0 + k − 1`` at once, for one sub-step per step (the surrogate).
+
+    The same quantities as :func:`gen_step` with a time axis: ``delay_m [B, k, 4]``,
+    ``gauge_m [B, k, 38]``, ``roll_rad [B, k]`` (with one sub-step the step centre is the only
+    sample, so the sub-step and the step-mean vibration are taken at the same time).
+    """
+    if static.n_sub != 1:
+        raise ValueError(f"gen_block needs one sub-step per step, got n_sub = {static.n_sub}")
+    dev = static.t0_tile_s.device
+    steps = torch.arange(j0, j0 + k, dtype=torch.float64, device=dev)
+    t = static.t0_tile_s[:, None] + (steps + 0.5) * static.step_s  # [B, k]
+    ang = rocking_angles(t, static.rock_amplitude_rad, static.rock_slot_s)  # [B, k, 3]
+    s_true = rotate_rows_small(static.s_body[:, None], ang[:, :, None, :])  # [B, k, 4, 3]
+    b_idx = torch.as_tensor(geometry.baseline_array, device=dev)
+    pos0 = static.positions_m
+    base0 = pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]]
+    if static.vib_amplitude_m > 0.0:
+        w = (2.0 * math.pi) * static.vib_freq_hz  # [N, 3]
+        ends = b_idx.reshape(-1)
+        tt = t[:, :, None, None]
+        arg = tt * w[ends] + static.vib_phase_rad[:, None, ends]  # [B, k, 6, 3]
+        vib = (static.vib_amplitude_m * static.vib_sub_factor[ends]) * torch.sin(arg)
+        base = base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
+        disp = (static.vib_amplitude_m * static.vib_mean_factor) * torch.sin(
+            tt * w + static.vib_phase_rad[:, None]
+        )  # [B, k, N, 3]
+        gauges = static.gauge0_m + disp.flatten(-2) @ static.gauge_jac_t
+    else:
+        base = base0.expand(t.shape[0], k, -1, -1)
+        gauges = static.gauge0_m.expand(t.shape[0], k, -1)
+    base4 = torch.cat([base, base[:, :, :1]], dim=2)
+    delay = (base4 * s_true).sum(-1)  # [B, k, 4]
+    return GenOut(delay, gauges, ang[..., 0])

@@ -198,6 +198,11 @@ class WalkBridge:
         w = (t_s - self.t_prev) / (self.t_next - self.t_prev)
         return self.prev + w * (self.next - self.prev)
 
+    def at_many(self, t_s: Tensor) -> Tensor:
+        """Walk values ``[B, n, 41]`` at the times ``t_s [n]`` (s), all inside the window."""
+        w = (t_s - self.t_prev) / (self.t_next - self.t_prev)
+        return self.prev[:, None] + w[None, :, None] * (self.next - self.prev)[:, None]
+
 
 @dataclass
 class ObsNoise:
@@ -320,7 +325,8 @@ def metrology(
     setup : fullsim.batch.BatchSetup
         The batch (its configuration, delay-line offsets and roll error are read).
     gauge_true_m : Tensor[B, 38]
-        True gauge lengths, m.
+        True gauge lengths, m (or ``[B, k, 38]`` for k steps at once; every argument then has
+        the same time axis).
     line_m : Tensor[B, 3]
         True delay-line settings (science, guide A, guide B), m.
     roll_true_rad : Tensor[B]
@@ -339,9 +345,11 @@ def metrology(
         science line, the field-dependent calibration error.
     """
     e = setup.cfg.errors
-    gauge = gauge_true_m + (e.gauge_white_m * white_scale) * z_gauge + walk_m[:, :N_GAUGE]
+    gauge = gauge_true_m + (e.gauge_white_m * white_scale) * z_gauge + walk_m[..., :N_GAUGE]
     white = (e.delay_line_white_m * white_scale) * z_line
-    line = line_m + setup.line_offset + white + walk_m[:, N_GAUGE:]
+    # A time axis ([B, k, ...], the surrogate's blocks) broadcasts the per-observation offsets.
+    offset = setup.line_offset if line_m.dim() == 2 else setup.line_offset[:, None]
+    line = line_m + offset + white + walk_m[..., N_GAUGE:]
     roll_sigma = setup.sig_roll * white_scale if e.roll else 0.0
     return gauge, line, roll_true_rad + roll_sigma * z_roll
 

@@ -111,7 +111,7 @@ def test_metrology_walks_and_fixed_errors_not_scaled(batch):
 # (τ ms, integration s, steps = lead-in ⌈50 ms / τ⌉ + integration / τ)
 @pytest.mark.parametrize(("tau", "integration_s", "n_steps"), [(10, 1.0, 105), (100, 4.0, 41)])
 def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integration_s, n_steps):
-    """simulate_batch_fast at τ: every metrology call gets white_scale = 1/√τ and the white
+    """simulate_batch_fast at τ: every step's metrology gets white_scale = 1/√τ and the white
     errors it produces from the surrogate's own normals have sd σ/√τ (12 rows × 105 or 41
     steps: gauges ±1.6 % / ±2.6 %, delay lines ±5.8 % / ±9.2 %, roll ±10 % / ±16 %)."""
     cfg, rt, ra, gm = batch
@@ -122,11 +122,13 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
     def spy(setup, gauge_true, line_m, roll_true, walk_m, z_gauge, z_line, z_roll, **kw):
         g, ln, r = real(setup, gauge_true, line_m, roll_true, walk_m, z_gauge, z_line, z_roll,
                         **kw)  # fmt: skip
-        seen["scale"].append(kw.get("white_scale", 1.0))
-        seen["gauge"].append((g - gauge_true - walk_m[:, :N_GAUGE]).numpy())
-        off = setup.line_offset + walk_m[:, N_GAUGE:]
-        seen["line"].append((ln - line_m - off).numpy())
-        seen["roll"].append((r - roll_true).numpy())
+        # The surrogate calls it for chunks of steps: [B, k, ...], time on axis 1.
+        k = gauge_true.shape[1]
+        seen["scale"] += [kw.get("white_scale", 1.0)] * k
+        seen["gauge"] += list((g - gauge_true - walk_m[..., :N_GAUGE]).numpy().swapaxes(0, 1))
+        off = setup.line_offset[:, None] + walk_m[..., N_GAUGE:]
+        seen["line"] += list((ln - line_m - off).numpy().swapaxes(0, 1))
+        seen["roll"] += list((r - roll_true).numpy().swapaxes(0, 1))
         return g, ln, r
 
     monkeypatch.setattr(fastsim.run, "metrology", spy)
