@@ -448,7 +448,12 @@ def test_unknown_study_and_options_are_refused(tmp_path):
     with pytest.raises(ValueError, match="forms"):
         run_study("uncalibrated-delay", TEST_STUDY, tmp_path, forms=["quartic"])
     assert not any(tmp_path.iterdir())
-    assert set(STUDIES) == {"uncalibrated-delay", "white-light-bias", "feed-forward", "calibration"}
+    with pytest.raises(ValueError, match="cases = .*field-nowhere"):
+        run_study("knee", None, tmp_path, cases=["field-nowhere"])
+    assert not any(tmp_path.iterdir())
+    assert set(STUDIES) == {
+        "uncalibrated-delay", "white-light-bias", "feed-forward", "calibration", "knee"
+    }  # fmt: skip
 
 
 def test_parse_option():
