@@ -52,7 +52,7 @@ CHUNK_STEPS = 50
 
 def _chunk(su, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max):
     """GEN, PERT and DP for the k steps from ``j0`` (normals ``z[name] [B, k, ...]``); returns
-    the regularised delays (minus nothing: every step) and their true values ``[B, k]``, and
+    the regularised delay of every step of the chunk and its true value ``[B, k]``, and
     raises ``clos_max`` in place."""
     k = walk.shape[1]
     g = gen_block(su.static, j0, k, su.geometry)

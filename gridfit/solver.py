@@ -650,6 +650,8 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings):
     """
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
+    if excess_noise_m(_residuals(pb, st), sigma, dof) == 0.0:
+        return 0.0, it  # χ² ≤ dof already: the weights and the factorisation stand
     eps = 0.0
     for _ in range(8):
         new = excess_noise_m(_residuals(pb, st), sigma, dof)

@@ -8,8 +8,6 @@ import numpy as np
 import pytest
 from scipy.optimize import brentq
 
-from fullsim.mission.config import Config
-from fullsim.mission.schedule import make_schedule
 from gridfit.score import star_errors
 from gridfit.solver import excess_noise_m, solve
 from gridfit.synthetic import synthetic_delays
@@ -17,16 +15,6 @@ from tests.gridfit.test_solver import truth_in_apriori_gauge
 
 SIGMA_M = 0.35e-9  # formal error written in the delay file
 EXCESS_M = 0.25e-9  # planted noise the formal errors do not carry
-
-
-@pytest.fixture(scope="module")
-def small():
-    """The widened-FoR network of test_solver (150 stars, 300 tiles)."""
-    cfg = Config().with_overrides(
-        sky=dict(n_grid=150, n_guide=300),
-        schedule=dict(n_tiles=300, n_fields=30, for_radius_deg=30.0, max_targets=20),
-    )
-    return make_schedule(cfg, 3)
 
 
 def test_estimator_matches_an_independent_root_finder():

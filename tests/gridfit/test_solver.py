@@ -7,7 +7,6 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from fullsim.mission.config import Config
 from fullsim.mission.schedule import make_schedule
 from fullsim.mission.sky import (
     UAS_RAD,
@@ -31,16 +30,6 @@ from gridfit.synthetic import synthetic_delays
 from tests.helpers import CONFIGS
 
 SIGMA_M = 0.35e-9
-
-
-@pytest.fixture(scope="module")
-def small():
-    """A widened-FoR network: 150 stars, 300 tiles, ~10 targets per tile, ~20 obs per star."""
-    cfg = Config().with_overrides(
-        sky=dict(n_grid=150, n_guide=300),
-        schedule=dict(n_tiles=300, n_fields=30, for_radius_deg=30.0, max_targets=20),
-    )
-    return make_schedule(cfg, 3)
 
 
 def params_by_id(cat: pd.DataFrame, ids: np.ndarray) -> np.ndarray:
