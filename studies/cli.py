@@ -146,6 +146,9 @@ def schedule(
     except ValueError as exc:
         fail(str(exc))
     s = summary
+    if s.get("mode") == "narrow_angle":
+        typer.echo(_narrow_schedule_line(cfg, seed, s, out))
+        return
     typer.echo(
         f"schedule '{cfg.run.name}' (seed {seed}): {s['n_tiles']} tiles, "
         f"{s['n_observations']} observations of {s['n_grid_stars']} grid stars "
@@ -155,6 +158,23 @@ def schedule(
         f"{s['max_target_offset_deg']:.4f} deg, position-angle coverage "
         f"{s['position_angle_coverage']:.2f}, {s['wall_s']:.1f} s\n"
         f"  written to {out}/ (catalog_*.parquet, schedule_*.parquet, config.toml, "
+        f"summary.json, sky.png)"
+    )
+
+
+def _narrow_schedule_line(cfg: Config, seed: int, s: dict, out: Path) -> str:
+    failed = [k[len("check_") :] for k, v in s.items() if k.startswith("check_") and not v]
+    return (
+        f"narrow-angle schedule '{cfg.run.name}' (seed {seed}): {s['n_visits']} visits, "
+        f"{s['n_orientations']} orientations of {s['dwells_per_orientation']} dwells "
+        f"({s['target_dwells_per_orientation']} on the target) of {s['dwell_s']:g} s, "
+        f"{s['n_observations']} observations\n"
+        f"  references at {s['reference_distance_deg'][0]:.3f}-"
+        f"{s['reference_distance_deg'][1]:.3f} deg, max guide offset "
+        f"{s['max_guide_offset_deg']:.2f} deg, min Sun angle {s['min_sun_angle_deg']:.2f} deg, "
+        f"roll {s['roll_deg'][0]:.6f} deg; checks "
+        + ("passed" if s["checks_passed"] else "FAILED: " + ", ".join(failed))
+        + f"\n  written to {out}/ (catalog_*.parquet, schedule_*.parquet, config.toml, "
         f"summary.json, sky.png)"
     )
 
@@ -265,6 +285,53 @@ def gridfit(
         f"actual/formal {s['actual_over_formal_pos']:.2f}\n"
         f"  {s['wall_s']:.1f} s, peak {s['peak_rss_mb']:.0f} MB; written to {out}/"
     )
+
+
+@app.command("narrow-angle-fit")
+def narrow_angle_fit(
+    schedule: Annotated[Path, typer.Option("--schedule", help="Narrow-angle schedule directory.")],
+    delays: Annotated[Path, typer.Option("--delays", help="Delay file (model §11) to solve.")],
+    out: OutOpt = Path("out/narrow_fit"),
+    order: Annotated[
+        int | None,
+        typer.Option("--order", help="Polynomial order per orientation (default: the config's)."),
+    ] = None,
+    force: ForceOpt = False,
+):
+    """Per-visit narrow-angle solution of a delay file, scored against the truth (model §17)."""
+    from fullsim.mission.schedule import read_schedule
+    from gridfit.narrow import run_narrow_fit
+
+    try:
+        if order is None:
+            meta = read_schedule(schedule)["meta"]
+            order = _config_from_meta(meta).narrow_angle.order
+        s = run_narrow_fit(delays, schedule, out, order=order, overwrite=force)
+    except (*run_errors(), FileExistsError) as exc:
+        fail(str(exc))
+
+    def f(key: str, fmt: str = ".3g") -> str:
+        v = s.get(key)
+        return "n/a" if v is None else format(v, fmt)
+
+    typer.echo(
+        f"narrow-angle fit (order {s['order']}): {s['n_visits_solved']} of {s['n_visits']} "
+        f"visits solved, {s['n_obs']} observations ({s['n_excluded']} excluded)\n"
+        f"  target error per visit (RMS): xi {f('rms_err_xi_uas')} +- {f('rms_err_xi_uas_unc')}"
+        f" uas, eta {f('rms_err_eta_uas')} +- {f('rms_err_eta_uas_unc')} uas; formal "
+        f"{f('mean_sigma_xi_uas')} / {f('mean_sigma_eta_uas')} uas; actual/formal "
+        f"{f('actual_over_formal_pooled')}; chi2/dof {f('chi2_reduced_mean')}\n"
+        f"  written to {out}/ (visits.parquet, stars.parquet, summary.json)"
+    )
+
+
+def _config_from_meta(meta: dict) -> Config:
+    import tomllib
+
+    from fullsim.mission.config import config_from_dict
+
+    text = (meta or {}).get("config_toml")
+    return config_from_dict(tomllib.loads(text)) if text else Config()
 
 
 @app.command()

@@ -19,7 +19,14 @@ from typing import Any
 import numpy as np
 import pandas as pd
 
-from fullsim.mission.config import Config, ConfigError, config_from_dict, dump_config, read_toml
+from fullsim.mission.config import (
+    Config,
+    ConfigError,
+    config_from_dict,
+    dump_config,
+    read_toml,
+    refuse_narrow_conflicts,
+)
 
 __all__ = [
     "add_field_error",
@@ -67,6 +74,7 @@ def load_study_config(path: str | Path | None) -> tuple[Config, dict[str, Any]]:
     options = data.pop("study", {})
     if not isinstance(options, dict):
         raise ConfigError(f"{str(p)!r}: 'study' must be a table of study options")
+    refuse_narrow_conflicts(data)
     return config_from_dict(data), options
 
 

@@ -13,7 +13,8 @@ progress, **options) -> summary``):
 - ``white-light-bias`` (model §15.2): :func:`studies.wl_bias.run_wl_bias`;
 - ``feed-forward`` (model §15.3): :func:`studies.feedforward.run_feedforward`;
 - ``calibration`` (model §14): :func:`studies.calibration.study_calibration`;
-- ``knee`` (model §15.4): :func:`studies.knee.run_knee`.
+- ``knee`` (model §15.4): :func:`studies.knee.run_knee`;
+- ``narrow-angle`` (model §17): :func:`studies.narrow_angle.run_narrow_angle`.
 
 This module imports the studies; no study imports it (shared helpers are in
 :mod:`studies.common`).  A study TOML file keeps the physical configuration (validated by
@@ -34,6 +35,7 @@ from studies.calibration import study_calibration
 from studies.common import load_study_config, merge_options
 from studies.feedforward import run_feedforward
 from studies.knee import run_knee
+from studies.narrow_angle import run_narrow_angle
 from studies.uncalibrated import run_uncalibrated
 from studies.wl_bias import run_wl_bias
 
@@ -46,6 +48,7 @@ STUDIES: dict[str, Callable[..., dict[str, Any]]] = {
     "feed-forward": run_feedforward,
     "calibration": study_calibration,
     "knee": run_knee,
+    "narrow-angle": run_narrow_angle,
 }
 
 

@@ -9,7 +9,9 @@ figure size in inches times ``DPI``; no tight bounding box, so the size is known
   without the bias corrections, for the two cases;
 - :func:`plot_feedforward` (15.3): residual white-light delay and regularised delays of one
   observation against time; :func:`plot_fringes`: one readout's counts in the four bins with
-  the model fringe.
+  the model fringe;
+- :func:`plot_narrow_angle` (§17): the narrow-angle target error against dwell time, walk
+  scale and polynomial order, and the error budget as bars.
 
 Never touches pyplot's global state, so it is safe in worker threads and tests.
 """
@@ -36,6 +38,8 @@ __all__ = [
     "plot_wl_bias",
     "plot_feedforward",
     "plot_fringes",
+    "plot_narrow_angle",
+    "NARROW_SIZE",
 ]
 
 DPI = 100
@@ -345,3 +349,87 @@ def plot_fringes(
         fig.suptitle(title, fontsize=11)
     fig.tight_layout()
     return _save(fig, path)
+
+
+NARROW_SIZE = (7.0, 4.6)
+_FID_STYLE = {"full": ("tab:blue", "o", "full simulator"), "fast": ("tab:orange", "s", "surrogate")}
+
+
+def _narrow_panel(ax, table: pd.DataFrame, sweep: str, xlabel: str, log_x: bool) -> None:
+    """One sweep's per-visit target error (pooled axes) and mean formal error per fidelity."""
+    t = table[table["sweep"] == sweep]
+    for fid, g in t.groupby("fidelity", sort=False):
+        color, marker, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
+        g = g.sort_values("value")
+        x = g["value"].to_numpy(np.float64)
+        ax.errorbar(x, g["rms_err_uas"], yerr=g["rms_err_uas_unc"], fmt=marker + "-",
+                    color=color, ms=6, capsize=3, lw=1, label=f"{name}: actual (RMS)")  # fmt: skip
+        ax.plot(x, g["formal_uas"], ":", color=color, lw=1.2, label=f"{name}: formal")
+    if log_x:
+        ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel("target error per visit (µas, RMS over visits and axes)")
+    ax.set_ylim(bottom=0)
+    ax.grid(True, which="both", lw=0.3)
+    ax.legend(fontsize=7)
+
+
+def plot_narrow_angle(out_dir: str | Path, table: pd.DataFrame, title: str = "") -> dict:
+    """The narrow-angle study's figures (model §17), one PNG per sweep present in ``table``.
+
+    Parameters
+    ----------
+    out_dir : str or Path
+        Folder of the PNGs (``NARROW_SIZE`` at ``DPI``): ``na_dwell.png`` (error against dwell
+        time), ``na_walk.png`` (against the random-walk scale), ``na_order.png`` (against the
+        polynomial order) and ``na_budget.png`` (the error budget as bars).
+    table : DataFrame
+        The study's results: ``sweep``, ``value`` (the budget rows: the step's index),
+        ``budget_step`` (its label), ``fidelity``, ``rms_err_uas``, ``rms_err_uas_unc``,
+        ``formal_uas``.
+    title : str
+        Prefix of every panel title.
+
+    Returns
+    -------
+    dict
+        ``{file name: path}`` of the PNGs written.
+    """
+    out = Path(out_dir)
+    specs = {
+        "dwell": ("na_dwell.png", "dwell time τ_dwell (s), orientation length fixed", False),
+        "walk": ("na_walk.png", "random-walk amplitude / model §8 value", True),
+        "order": ("na_order.png", "polynomial order p per orientation", False),
+    }
+    files = {}
+    for sweep, (name, xlabel, log_x) in specs.items():
+        if not (table["sweep"] == sweep).any():
+            continue
+        fig = Figure(figsize=NARROW_SIZE)
+        ax = fig.subplots()
+        _narrow_panel(ax, table, sweep, xlabel, log_x)
+        ax.set_title(f"{title}: narrow-angle target error against {sweep}", fontsize=10)
+        fig.tight_layout()
+        files[name] = str(_save(fig, out / name))
+    b = table[table["sweep"] == "budget"]
+    if len(b):
+        fig = Figure(figsize=(NARROW_SIZE[0] + 2, NARROW_SIZE[1]))
+        ax = fig.subplots()
+        b = b.sort_values("value")
+        steps = list(dict.fromkeys(b["budget_step"]))
+        fids = list(dict.fromkeys(b["fidelity"]))
+        w = 0.8 / len(fids)
+        for i, fid in enumerate(fids):
+            color, _, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
+            g = b[b["fidelity"] == fid].set_index("budget_step").reindex(steps)
+            x = np.arange(len(steps)) + (i - (len(fids) - 1) / 2) * w
+            ax.bar(x, g["rms_err_uas"], w, yerr=g["rms_err_uas_unc"], color=color, capsize=3,
+                   label=name)  # fmt: skip
+        ax.set_xticks(np.arange(len(steps)), steps, rotation=15, fontsize=8)
+        ax.set_ylabel("target error per visit (µas)")
+        ax.set_title(f"{title}: error budget (sources added one at a time)", fontsize=10)
+        ax.grid(True, axis="y", lw=0.3)
+        ax.legend(fontsize=8)
+        fig.tight_layout()
+        files["na_budget.png"] = str(_save(fig, out / "na_budget.png"))
+    return files

@@ -18,7 +18,14 @@ from typing import Annotated, Any, Literal
 
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, field_validator, model_validator
 
-__all__ = ["Config", "ConfigError", "load_config", "config_from_dict", "dump_config"]
+__all__ = [
+    "Config",
+    "ConfigError",
+    "load_config",
+    "config_from_dict",
+    "dump_config",
+    "refuse_narrow_conflicts",
+]
 
 
 class ConfigError(ValueError):
@@ -78,6 +85,9 @@ class SkySection(_Section):
 class ScheduleSection(_Section):
     """model §3: fields, tiles and timing."""
 
+    # "grid": the global grid campaign (model §3); "narrow_angle": visits of a target and its
+    # references (model §17), whose timing keys below are derived from [narrow_angle].
+    mode: Literal["grid", "narrow_angle"] = "grid"
     mission_years: Annotated[float, Field(gt=0, le=20)] = 5.0
     n_tiles: Annotated[int, Field(ge=1, le=1_000_000)] = 27_000
     n_fields: Annotated[int, Field(ge=1, le=100_000)] = 768
@@ -205,6 +215,64 @@ class GridfitSection(_Section):
     excess_noise: bool = True
 
 
+class NarrowAngleSection(_Section):
+    """model §17: narrow-angle visits (used when ``schedule.mode = "narrow_angle"``)."""
+
+    n_visits: Annotated[int, Field(ge=1, le=100_000)] = 30
+    n_ref: Annotated[int, Field(ge=2, le=20)] = 4
+    target_mag: Magnitude = 7.0
+    ref_mag: Magnitude = 10.0
+    ref_min_deg: Annotated[float, Field(gt=0, le=5.0)] = 0.5
+    ref_max_deg: Annotated[float, Field(gt=0, le=5.0)] = 1.0
+    orientation_s: PosFloat = 1200.0
+    dwell_s: Annotated[float, Field(ge=5.0, le=60.0)] = 30.0
+    switch_s: NonNegFloat = 2.0
+    roll_gap_s: NonNegFloat = 300.0
+    roll_deg: Annotated[float, Field(gt=0, lt=180.0)] = 90.0
+    # Order p of each orientation's delay polynomial in the per-visit solution.
+    order: Annotated[int, Field(ge=0, le=6)] = 2
+
+    @model_validator(mode="after")
+    def _annulus(self) -> NarrowAngleSection:
+        if self.ref_max_deg < self.ref_min_deg:
+            raise ValueError(
+                f"narrow_angle.ref_max_deg = {self.ref_max_deg} is below narrow_angle.ref_min_deg"
+                f" = {self.ref_min_deg}; allowed: ref_min_deg <= ref_max_deg"
+            )
+        return self
+
+    def n_dwells(self, guide_acquisition_s: float) -> int:
+        """Dwells per orientation: the longest chop sequence T R1 T R2 … that fits in
+        ``orientation_s`` after the guide acquisition and ends on the target (an odd count)."""
+        room = self.orientation_s - guide_acquisition_s
+        n = int(math.floor(room / (self.switch_s + self.dwell_s) + 1e-9))
+        return n if n % 2 == 1 else n - 1
+
+
+# Keys of [schedule] that the narrow-angle mode derives from [narrow_angle].
+_NARROW_DERIVED = ("n_tiles", "max_targets", "slew_s", "integration_s")
+
+
+def _narrow_schedule_keys(data: dict[str, Any]) -> dict[str, Any]:
+    """The derived [schedule] keys of a narrow-angle configuration (raw dict in, dict out)."""
+    na = NarrowAngleSection.model_validate(data.get("narrow_angle", {}))
+    acq = float(data.get("schedule", {}).get("guide_acquisition_s", 60.0))
+    n = na.n_dwells(acq)
+    if n < 2 * na.n_ref + 1:
+        raise ValueError(
+            f"narrow_angle.orientation_s = {na.orientation_s}: with narrow_angle.dwell_s = "
+            f"{na.dwell_s} and switch_s = {na.switch_s} after schedule.guide_acquisition_s = "
+            f"{acq} it holds {max(n, 0)} dwell(s); at least {2 * na.n_ref + 1} are needed to "
+            f"visit the target and each of the {na.n_ref} references (narrow_angle.n_ref)"
+        )
+    return {
+        "n_tiles": 2 * na.n_visits,
+        "max_targets": n,
+        "slew_s": na.switch_s,
+        "integration_s": na.dwell_s,
+    }
+
+
 class Config(_Section):
     """The whole resolved configuration of a run."""
 
@@ -217,6 +285,25 @@ class Config(_Section):
     fringe: FringeSection = FringeSection()
     fastsim: FastsimSection = FastsimSection()
     gridfit: GridfitSection = GridfitSection()
+    narrow_angle: NarrowAngleSection = NarrowAngleSection()
+
+    @model_validator(mode="before")
+    @classmethod
+    def _derive_narrow(cls, data: Any) -> Any:
+        # In narrow-angle mode each orientation is a tile and each dwell an observation slot:
+        # the [schedule] timing follows [narrow_angle], so that the simulators (which read only
+        # [schedule]) step the chop sequence unchanged.  load_config refuses a file that sets
+        # these keys to other values; here (copies, overrides) they are simply re-derived.
+        if not isinstance(data, dict):
+            return data
+        sched = data.get("schedule", {})
+        if not isinstance(sched, dict) or sched.get("mode") != "narrow_angle":
+            return data
+        try:
+            derived = _narrow_schedule_keys(data)
+        except ValidationError:
+            return data  # the [narrow_angle] field's own validation names the bad key
+        return {**data, "schedule": {**sched, **derived}}
 
     @model_validator(mode="after")
     def _fits_in_mission(self) -> Config:
@@ -297,7 +384,31 @@ def load_config(path: str | Path | None) -> Config:
     """Read and validate a TOML run file (``None`` gives the defaults of docs/model.md)."""
     if path is None:
         return Config()
-    return config_from_dict(read_toml(path))
+    data = read_toml(path)
+    refuse_narrow_conflicts(data)
+    return config_from_dict(data)
+
+
+def refuse_narrow_conflicts(data: dict[str, Any]) -> None:
+    """A narrow-angle file must not set the derived [schedule] keys to other values."""
+    sched = data.get("schedule", {})
+    if not isinstance(sched, dict) or sched.get("mode") != "narrow_angle":
+        return
+    try:
+        derived = _narrow_schedule_keys(data)
+    except (ValueError, ValidationError):
+        return  # validation proper reports it, naming the key
+    bad = [
+        f"schedule.{k} = {sched[k]!r} (derived: {derived[k]!r})"
+        for k in _NARROW_DERIVED
+        if k in sched and sched[k] != derived[k]
+    ]
+    if bad:
+        raise ConfigError(
+            "invalid configuration: in narrow-angle mode the schedule timing follows "
+            "[narrow_angle] (n_visits, dwell_s, switch_s, orientation_s); remove or correct "
+            + "; ".join(bad)
+        )
 
 
 def _toml_value(v: Any) -> str:

@@ -25,41 +25,34 @@ Choices where the model leaves room (also in ``docs/model.md``):
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass, field
 
 import numpy as np
 import pandas as pd
 
 from fullsim.mission.config import Config
+from fullsim.mission.narrow import make_narrow_schedule
 from fullsim.mission.rng import stream
 from fullsim.mission.sky import (
     YEAR_S,
     catalog_params,
-    east_north,
     make_catalogs,
     position_of_date,
     sun_direction,
     unit_vector,
 )
+from fullsim.mission.tiles import (
+    SCIENCE_BASELINE_M,
+    Schedule,
+    body_axes,
+    candidates,
+    choose_guides,
+    pairs_for_tiles,
+    with_positions,
+)
 
 __all__ = ["Schedule", "make_schedule", "fibonacci_sphere", "SCIENCE_BASELINE_M"]
 
-# Design length of the science baseline S1 -> S7 (model §4); B_reg has this length.
-SCIENCE_BASELINE_M = 10.0
 _GOLDEN = (np.sqrt(5.0) - 1.0) / 2.0
-
-
-@dataclass
-class Schedule:
-    """A generated schedule: catalogs, observation tables and their summary."""
-
-    catalog_true: pd.DataFrame
-    catalog_apriori: pd.DataFrame
-    obs_true: pd.DataFrame
-    obs_apriori: pd.DataFrame
-    fields: np.ndarray
-    t_ref_s: float
-    summary: dict = field(default_factory=dict)
 
 
 def fibonacci_sphere(n: int) -> np.ndarray:
@@ -69,10 +62,6 @@ def fibonacci_sphere(n: int) -> np.ndarray:
     lon = np.mod(2.0 * np.pi * i * _GOLDEN, 2.0 * np.pi)
     r = np.sqrt(1.0 - z * z)
     return np.stack([r * np.cos(lon), r * np.sin(lon), z], axis=-1)
-
-
-def _lonlat(v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    return np.arctan2(v[..., 1], v[..., 0]), np.arcsin(np.clip(v[..., 2], -1.0, 1.0))
 
 
 def _assign_fields(cfg: Config, fields: np.ndarray, seed: int):
@@ -114,45 +103,10 @@ def _assign_fields(cfg: Config, fields: np.ndarray, seed: int):
     return t_tile, field_of_tile, psi
 
 
-def _body_axes(boresight: np.ndarray, psi: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    lon, lat = _lonlat(boresight)
-    e, n = east_north(lon, lat)
-    x = np.cos(psi)[:, None] * e + np.sin(psi)[:, None] * n
-    y = np.cross(boresight, x)
-    return x, y
-
-
-def _candidates(
-    fields: np.ndarray, stars_ref: np.ndarray, radius_rad: float
-) -> tuple[np.ndarray, np.ndarray]:
-    """(field, star) pairs with the star within ``radius`` of the field centre at t_ref."""
-    cos_r = np.cos(radius_rad)
-    f_idx, s_idx = [], []
-    chunk = max(1, 2_000_000 // max(1, len(stars_ref)))
-    for a in range(0, len(fields), chunk):
-        dots = fields[a : a + chunk] @ stars_ref.T
-        ff, ss = np.nonzero(dots >= cos_r)
-        f_idx.append(ff + a)
-        s_idx.append(ss)
-    return np.concatenate(f_idx), np.concatenate(s_idx)
-
-
-def _pairs_for_tiles(field_of_tile: np.ndarray, cand_f: np.ndarray, cand_s: np.ndarray):
-    """Expand field candidates to (tile, star) pairs."""
-    order = np.argsort(cand_f, kind="stable")
-    cand_f, cand_s = cand_f[order], cand_s[order]
-    n_f = int(max(field_of_tile.max(), cand_f.max() if len(cand_f) else 0)) + 1
-    starts = np.searchsorted(cand_f, np.arange(n_f))
-    counts = np.bincount(cand_f, minlength=n_f)
-    per_tile = counts[field_of_tile]
-    tile_idx = np.repeat(np.arange(len(field_of_tile)), per_tile)
-    offs = np.arange(per_tile.sum()) - np.repeat(np.cumsum(per_tile) - per_tile, per_tile)
-    star_idx = cand_s[np.repeat(starts[field_of_tile], per_tile) + offs]
-    return tile_idx, star_idx
-
-
 def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) -> Schedule:
-    """Generate catalogs and the five-year schedule (model §2–3).
+    """Generate catalogs and the five-year schedule (model §2–3), or, when
+    ``schedule.mode = "narrow_angle"``, the narrow-angle visits (model §17,
+    :func:`fullsim.mission.narrow.make_narrow_schedule`).
 
     Parameters
     ----------
@@ -167,6 +121,8 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     -------
     Schedule
     """
+    if cfg.schedule.mode == "narrow_angle":
+        return make_narrow_schedule(cfg, seed)
     t0 = time.perf_counter()
     seed = cfg.run.seed if seed is None else int(seed)
     s = cfg.schedule
@@ -182,7 +138,7 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     fields = fibonacci_sphere(s.n_fields)
     t_tile, field_of_tile, psi = _assign_fields(cfg, fields, seed)
     bore = fields[field_of_tile]
-    xb, yb = _body_axes(bore, psi)
+    xb, yb = body_axes(bore, psi)
 
     radius = np.radians(s.for_radius_deg)
     inner = radius - np.radians(s.edge_margin_arcsec / 3600.0)
@@ -191,8 +147,8 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     u_ref = unit_vector(p_ap[:, 0], p_ap[:, 1])
 
     # Targets.
-    cf, cs = _candidates(fields, u_ref[grid_ids], radius + pad)
-    ti, si = _pairs_for_tiles(field_of_tile, cf, grid_ids[cs])
+    cf, cs = candidates(fields, u_ref[grid_ids], radius + pad)
+    ti, si = pairs_for_tiles(field_of_tile, cf, grid_ids[cs])
     u_t = position_of_date(p_ap[si], t_tile[ti], t_ref)
     cosd = np.sum(u_t * bore[ti], axis=-1)
     keep = cosd >= np.cos(inner)
@@ -205,8 +161,8 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     if len(ti) == 0:
         raise ValueError("the schedule has no observations: no grid star falls inside any FoR")
 
-    guide_a, guide_b = _guides(cfg, fields, field_of_tile, u_ref, p_ap, guide_ids, t_tile, bore,
-                               yb, t_ref, radius + pad, inner)  # fmt: skip
+    guide_a, guide_b = choose_guides(cfg, fields, field_of_tile, u_ref, p_ap, guide_ids, t_tile,
+                                     bore, yb, t_ref, radius + pad, inner)  # fmt: skip
 
     # Timing inside each tile.
     per_obs = s.slew_s + s.integration_s
@@ -244,56 +200,11 @@ def make_schedule(cfg: Config, seed: int | None = None, progress: bool = False) 
     ga, gb = guide_a[ti], guide_b[ti]
 
     pos = (si, ga, gb, t_mid, t_ref, xb[ti], yb[ti], radius)
-    obs_true = _with_positions(base, p_true, *pos)
-    obs_ap = _with_positions(base, p_ap, *pos)
+    obs_true = with_positions(base, p_true, *pos)
+    obs_ap = with_positions(base, p_ap, *pos)
     sched = Schedule(truth, apriori, obs_true, obs_ap, fields, t_ref)
     sched.summary = summarize(sched, cfg, time.perf_counter() - t0)
     return sched
-
-
-def _guides(cfg, fields, field_of_tile, u_ref, p_ap, guide_ids, t_tile, bore, yb, t_ref, reach,
-            inner):  # fmt: skip
-    """Each tile's two guides: extremes of the ŷ_body coordinate among those inside its FoR."""
-    s = cfg.schedule
-    gf, gs = _candidates(fields, u_ref[guide_ids], reach)
-    gti, gsi = _pairs_for_tiles(field_of_tile, gf, guide_ids[gs])
-    ug = position_of_date(p_ap[gsi], t_tile[gti], t_ref)
-    gin = np.sum(ug * bore[gti], axis=-1) >= np.cos(inner)
-    gti, gsi, ug = gti[gin], gsi[gin], ug[gin]
-    n_in = np.bincount(gti, minlength=s.n_tiles)
-    if (n_in < 2).any():
-        bad = int(np.flatnonzero(n_in < 2)[0])
-        raise ValueError(
-            f"tile {bad} has {n_in[bad]} guide star(s) inside its FoR; two are needed "
-            f"(raise sky.n_guide = {cfg.sky.n_guide})"
-        )
-    ycoord = np.sum(ug * yb[gti], axis=-1)
-    order = np.lexsort((ycoord, gti))
-    first = np.searchsorted(gti[order], np.arange(s.n_tiles))
-    last = np.searchsorted(gti[order], np.arange(s.n_tiles), side="right") - 1
-    guide_a = gsi[order][first]
-    guide_b = gsi[order][last]
-
-    return guide_a, guide_b
-
-
-def _with_positions(base, params, si, ga, gb, t_mid, t_ref, xb, yb, radius) -> pd.DataFrame:
-    """The observation table with the star and guide directions of date of ``params``."""
-    df = base.copy()
-    us = position_of_date(params[si], t_mid, t_ref)
-    ua = position_of_date(params[ga], t_mid, t_ref)
-    ub = position_of_date(params[gb], t_mid, t_ref)
-    for j, c in enumerate("xyz"):
-        df[f"star_{c}"] = us[:, j]
-    df["offset_az"] = np.sum(us * xb, axis=-1) / np.sin(radius)
-    df["offset_el"] = np.sum(us * yb, axis=-1) / np.sin(radius)
-    df["guide_a_id"] = ga.astype(np.int64)
-    df["guide_b_id"] = gb.astype(np.int64)
-    for j, c in enumerate("xyz"):
-        df[f"guide_a_{c}"] = ua[:, j]
-    for j, c in enumerate("xyz"):
-        df[f"guide_b_{c}"] = ub[:, j]
-    return df
 
 
 def summarize(sched: Schedule, cfg: Config, wall_s: float) -> dict:

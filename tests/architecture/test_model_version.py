@@ -9,8 +9,12 @@ model version in ``tests/data/model_hashes.json``.
 
 When it fails: if the change of numbers is intended, bump ``MODEL_VERSION`` and record the
 new hashes (the failure message prints them); if not, the change has a bug.  The hashes are
-of float64 results on the project's CPU build of torch; another CPU or torch build may round
-differently (the test then says so rather than passing silently).
+of float64 results on the project's CPU build of torch, and another CPU or torch build rounds
+differently (an AVX2 AMD machine and the earlier development machine give different bytes for
+the same code), so they are recorded per platform (:func:`platform_key`): the test passes when
+the current hashes equal one recorded entry of this model version, fails when they do not and
+the current platform has an entry (the numbers changed), and is skipped, saying what to record,
+on a platform without an entry (it cannot tell a code change from a rounding change there).
 """
 
 from __future__ import annotations
@@ -68,13 +72,39 @@ def test_table_hash_sees_one_ulp():
     assert table_hash(df) == table_hash(df.copy())
 
 
+def platform_key() -> str:
+    """The CPU capability torch dispatches to, the CPU model and the torch version."""
+    import platform
+
+    import torch
+
+    model = platform.processor() or platform.machine()
+    try:
+        with open("/proc/cpuinfo", encoding="utf-8") as fh:
+            names = [ln.split(":", 1)[1].strip() for ln in fh if ln.startswith("model name")]
+        model = names[0] if names else model
+    except OSError:
+        pass
+    return f"{torch.backends.cpu.get_cpu_capability()}|{model}|torch {torch.__version__}"
+
+
 def test_delays_change_only_with_the_model_version(current):
     recorded = json.loads(HASHES.read_text())
-    hint = f"record in {HASHES.relative_to(ROOT)}: {json.dumps(current)}"
+    key = platform_key()
+    entry = {"fast": current["fast"], "full": current["full"]}
+    hint = (
+        f"record in {HASHES.relative_to(ROOT)}: \"model_version\": \"{MODEL_VERSION}\" and "
+        f"under \"platforms\": {json.dumps({key: entry})}"
+    )
     if recorded["model_version"] != MODEL_VERSION:
         pytest.fail(f"MODEL_VERSION is now {MODEL_VERSION}: {hint}")
+    platforms = recorded["platforms"]
+    if entry in platforms.values():
+        return
+    if key not in platforms:
+        pytest.skip(f"no delay hashes recorded for platform {key!r}: {hint}")
     for fidelity in ("fast", "full"):
-        assert current[fidelity] == recorded[fidelity], (
+        assert current[fidelity] == platforms[key][fidelity], (
             f"the {fidelity} simulator's delays changed but MODEL_VERSION "
             f"({MODEL_VERSION}) did not: bump it if the change is intended, then {hint}"
         )
