@@ -4,7 +4,8 @@ Public surface for study scripts (:mod:`studies.api`, imported on first use): sc
 (:func:`make_schedule_dir`, :func:`ensure_schedule`), campaigns (:func:`run_mission`), a
 user-defined field error (:func:`add_field_error`), grid fits scored against the truth
 (:func:`grid_fit`), the catalog-error law (:func:`fit_catalog_law`, :func:`catalog_law`), plots
-(:func:`plot_catalog_error`) and the packaged studies (:func:`run_study`, :data:`STUDIES`).
+(:func:`plot_catalog_error`), the narrow-angle solution (:func:`narrow_angle_fit`) and the
+packaged studies (:func:`run_study`, :data:`STUDIES`).
 """
 
 from __future__ import annotations
@@ -22,6 +23,7 @@ _EXPORTS = {
     "fit_catalog_law": "studies.api",
     "catalog_law": "studies.api",
     "plot_catalog_error": "studies.api",
+    "narrow_angle_fit": "studies.api",
     "run_study": "studies.registry",
     "STUDIES": "studies.registry",
 }

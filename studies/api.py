@@ -13,7 +13,8 @@ studies are built from the same pieces; a user's own study is a short script of 
   of the normalised offsets) added to a run's delays, exact by linearity;
 - :func:`grid_fit` — the grid solution of a delay table scored against the truth;
 - :func:`fit_catalog_law`, :func:`catalog_law` — σ_catalog = σ₀ √(1 + (σ_u/σ_k)²);
-- :func:`plot_catalog_error` — catalog error against a swept parameter, on a path or an Axes.
+- :func:`plot_catalog_error` — catalog error against a swept parameter, on a path or an Axes;
+- :func:`narrow_angle_fit` — the per-visit narrow-angle solution (model §17) of a delay table.
 
 For a single batch of observations in memory, :func:`fullsim.simulate_batch` and
 :func:`fastsim.simulate_batch_fast` take schedule rows directly (and a ``field_error`` too).
@@ -45,6 +46,7 @@ __all__ = [
     "fit_catalog_law",
     "catalog_law",
     "plot_catalog_error",
+    "narrow_angle_fit",
 ]
 
 
@@ -104,6 +106,42 @@ def grid_fit(
         delays = read_parquet(delays)
     sol, cat, sc = fit_schedule(delays, sched, (cfg or Config()).gridfit)
     return GridFit(sol, cat, sc)
+
+
+def narrow_angle_fit(
+    delays: pd.DataFrame | str | Path,
+    schedule: str | Path | dict,
+    order: int = 2,
+    rotation: bool = False,
+):
+    """Solve every visit of a narrow-angle delay table and score it against the truth.
+
+    Parameters
+    ----------
+    delays : DataFrame or path
+        Delay-measurement table (model §11) of a narrow-angle schedule, or its Parquet file.
+    schedule : path or dict
+        The narrow-angle schedule directory, or what ``read_schedule`` returns.
+    order : int
+        Polynomial order per orientation (0..6).
+    rotation : bool
+        Also fit a rotation of each orientation's baseline about the line of sight, with the
+        references fixing the frame's orientation (docs/model/17_narrow_angle.md).
+
+    Returns
+    -------
+    gridfit.narrow.NarrowSolution
+        ``visits`` (one row per visit: the target's offset, formal and actual errors, µas),
+        ``stars`` and ``summary`` (RMS target errors with uncertainties, actual/formal).
+    """
+    from fullsim.mission.io import read_parquet
+    from fullsim.mission.schedule import read_schedule
+    from gridfit.narrow import fit_narrow_angle
+
+    sched = read_schedule(schedule) if isinstance(schedule, (str, Path)) else schedule
+    if not isinstance(delays, pd.DataFrame):
+        delays = read_parquet(delays)
+    return fit_narrow_angle(delays, sched, order=order, rotation=rotation)
 
 
 def plot_catalog_error(

@@ -31,6 +31,11 @@ Options (``[study]`` table of a study file, or keyword arguments):
   others run through the surrogate only.  ``["order"]`` keeps the full simulator to the
   nominal point (the order sweep refits it): the documented subset for a nominal-scale study
   whose full-simulator campaign would not fit in a working day.
+- ``models`` (["spec", "rotation"]): the per-visit solution models fitted to every simulation:
+  ``spec`` is model §17 (star offsets and a polynomial per orientation); ``rotation`` adds a
+  rotation of each orientation's baseline about the line of sight, with the references fixing
+  the frame's orientation too (docs/model/17_narrow_angle.md: a constant attitude error per
+  orientation is otherwise absorbed, exactly, by the star offsets).
 - ``batch`` (None: :func:`studies.mission.default_batch`), ``device`` ("cpu"),
   ``overwrite`` (false: refuse earlier runs made with another configuration or code).
 
@@ -63,6 +68,9 @@ from studies.runner import TaskSpec, collect, run_tasks
 __all__ = ["DEFAULTS", "BUDGET_STEPS", "budget_overrides", "run_narrow_angle", "narrow_sim_task"]
 
 SWEEPS = ("dwell", "walk", "order", "budget")
+#: Solution models: "spec" (model §17: offsets and a polynomial per orientation) and
+#: "rotation" (also a rotation of each orientation's baseline about the line of sight).
+MODELS = ("spec", "rotation")
 DEFAULTS: dict[str, Any] = {
     "sweeps": list(SWEEPS),
     "dwell_s": [5.0, 10.0, 30.0, 60.0],
@@ -70,6 +78,7 @@ DEFAULTS: dict[str, Any] = {
     "orders": [0, 1, 2, 3],
     "fidelities": ["full", "fast"],
     "full_sweeps": list(SWEEPS),
+    "models": list(MODELS),
     "batch": None,
     "device": "cpu",
     "overwrite": False,
@@ -120,6 +129,10 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
     if any(x not in SWEEPS for x in fs):
         raise ValueError(f"study option full_sweeps = {fs!r}: values among {SWEEPS}")
     o["full_sweeps"] = fs
+    ms = list(o["models"])
+    if not ms or any(m not in MODELS for m in ms) or len(set(ms)) != len(ms):
+        raise ValueError(f"study option models = {ms!r}: distinct values among {MODELS}")
+    o["models"] = ms
     b = o["batch"]
     if not (b is None or (isinstance(b, int) and 1 <= b <= 100_000)):
         raise ValueError(f"study option batch = {b!r}: an integer from 1 to 100000")
@@ -228,30 +241,37 @@ def _write_point(out: Path, p: dict, delays: pd.DataFrame, seed: int, digest: st
 
 
 def _fit_rows(
-    p: dict, delays: pd.DataFrame, sched: dict, orders: list[int]
+    p: dict, delays: pd.DataFrame, sched: dict, orders: list[int], models: list[str]
 ) -> tuple[list[dict], dict]:
-    """The per-visit fits of one simulation at each wanted order: (sweep, value, order) rows."""
+    """The per-visit fits of one simulation at each wanted (model, order): one row per
+    (sweep, value, model, order); and the fits by (model, order)."""
     from gridfit.narrow import fit_narrow_angle
 
     nominal_order = p["cfg"].narrow_angle.order
     rows = []
-    fits: dict[int, Any] = {}
+    fits: dict[tuple[str, int], Any] = {}
     for sweep, value in p["uses"]:
-        for order in orders if sweep == "order" else [nominal_order]:
-            if order not in fits:
-                fits[order] = fit_narrow_angle(delays, sched, order=order)
-            s = fits[order].summary
-            rows.append({
-                "sweep": sweep, "value": float(order if sweep == "order" else value),
-                "fidelity": p["fidelity"], "dwell_s": p["dwell_s"],
-                "walk_scale": p["walk_scale"], "budget_step": BUDGET_STEPS[p["budget_step"]][0],
-                "order": order, "point": p["label"],
-                **{k: (math.nan if v is None else v) for k, v in s.items()
-                   if v is None or isinstance(v, (int, float, np.number))},
-                "formal_uas": 0.5 * _num(s.get("mean_sigma_xi_uas"))
-                + 0.5 * _num(s.get("mean_sigma_eta_uas")),
-            })  # fmt: skip
+        for model in models:
+            for order in orders if sweep == "order" else [nominal_order]:
+                key = (model, order)
+                if key not in fits:
+                    fits[key] = fit_narrow_angle(delays, sched, order=order,
+                                                 rotation=model == "rotation")  # fmt: skip
+                rows.append(_row(p, sweep, value, model, order, fits[key].summary))
     return rows, fits
+
+
+def _row(p: dict, sweep: str, value: Any, model: str, order: int, s: dict) -> dict:
+    return {
+        "sweep": sweep, "value": float(order if sweep == "order" else value),
+        "fidelity": p["fidelity"], "model": model, "dwell_s": p["dwell_s"],
+        "walk_scale": p["walk_scale"], "budget_step": BUDGET_STEPS[p["budget_step"]][0],
+        "order": order, "point": p["label"],
+        **{k: (math.nan if v is None else v) for k, v in s.items()
+           if v is None or isinstance(v, (int, float, np.number))},
+        "formal_uas": 0.5 * _num(s.get("mean_sigma_xi_uas"))
+        + 0.5 * _num(s.get("mean_sigma_eta_uas")),
+    }  # fmt: skip
 
 
 def run_narrow_angle(
@@ -335,10 +355,10 @@ def _simulate(cfg, seed, out, points, scheds, o, scheduler, n_workers, progress)
         steps[p["fidelity"]] += int(delays["sim_steps"].sum())
         _write_point(out, p, delays, seed, scheds[p["dwell_s"]][1])
         r, fits = _fit_rows(p, delays.drop(columns=["point"]), sched_cache[p["dwell_s"]],
-                            o["orders"])  # fmt: skip
+                            o["orders"], o["models"])  # fmt: skip
         rows += r
-        for order, f in fits.items():
-            f.visits.to_csv(out / "points" / label / f"visits_p{order}.csv", index=False)
+        for (model, order), f in fits.items():
+            f.visits.to_csv(out / "points" / label / f"visits_{model}_p{order}.csv", index=False)
     sims = {
         "n_tasks": len(tasks), "n_tasks_skipped": res.n_skipped, "n_workers": res.n_workers,
         "full_obs_ms": steps["full"], "fast_obs_steps": steps["fast"],
@@ -351,12 +371,13 @@ def _budget(table: pd.DataFrame, cfg: Config) -> list[dict[str, Any]]:
     """The error budget per fidelity: each step's RMS error and its quadrature increment."""
     b = table[table["sweep"] == "budget"]
     out = []
-    for fid, g in b.groupby("fidelity", sort=False):
+    for (fid, model), g in b.groupby(["fidelity", "model"], sort=False):
         prev = 0.0
         for _, r in g.sort_values("value").iterrows():
             v = float(r["rms_err_uas"])
             inc = math.sqrt(max(v * v - prev * prev, 0.0))
-            out.append({"fidelity": fid, "step": r["budget_step"], "rms_err_uas": v,
+            out.append({"fidelity": fid, "model": model, "step": r["budget_step"],
+                        "rms_err_uas": v,
                         "rms_err_uas_unc": float(r["rms_err_uas_unc"]),
                         "quadrature_increment_uas": inc})  # fmt: skip
             prev = v

@@ -355,21 +355,31 @@ NARROW_SIZE = (7.0, 4.6)
 _FID_STYLE = {"full": ("tab:blue", "o", "full simulator"), "fast": ("tab:orange", "s", "surrogate")}
 
 
+def _narrow_groups(t: pd.DataFrame):
+    """(label, colour, marker, filled, rows) per fidelity and solution model."""
+    if "model" not in t:
+        t = t.assign(model="spec")
+    for (fid, model), g in t.groupby(["fidelity", "model"], sort=False):
+        color, marker, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
+        suffix = "" if model == "spec" else " + rotation terms"
+        yield f"{name}{suffix}", color, marker, model == "spec", g
+
+
 def _narrow_panel(ax, table: pd.DataFrame, sweep: str, xlabel: str, log_x: bool) -> None:
     """One sweep's per-visit target error (pooled axes) and mean formal error per fidelity."""
     t = table[table["sweep"] == sweep]
-    for fid, g in t.groupby("fidelity", sort=False):
-        color, marker, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
+    for name, color, marker, filled, g in _narrow_groups(t):
         g = g.sort_values("value")
         x = g["value"].to_numpy(np.float64)
-        ax.errorbar(x, g["rms_err_uas"], yerr=g["rms_err_uas_unc"], fmt=marker + "-",
-                    color=color, ms=6, capsize=3, lw=1, label=f"{name}: actual (RMS)")  # fmt: skip
+        ax.errorbar(x, g["rms_err_uas"], yerr=g["rms_err_uas_unc"], fmt=marker,
+                    color=color, mfc=color if filled else "none", ms=6, capsize=3, lw=1,
+                    ls="-" if filled else "--", label=f"{name}: actual (RMS)")  # fmt: skip
         ax.plot(x, g["formal_uas"], ":", color=color, lw=1.2, label=f"{name}: formal")
     if log_x:
         ax.set_xscale("symlog", linthresh=1.0)
+    ax.set_yscale("log")
     ax.set_xlabel(xlabel)
     ax.set_ylabel("target error per visit (µas, RMS over visits and axes)")
-    ax.set_ylim(bottom=0)
     ax.grid(True, which="both", lw=0.3)
     ax.legend(fontsize=7)
 
@@ -385,7 +395,8 @@ def plot_narrow_angle(out_dir: str | Path, table: pd.DataFrame, title: str = "")
         polynomial order) and ``na_budget.png`` (the error budget as bars).
     table : DataFrame
         The study's results: ``sweep``, ``value`` (the budget rows: the step's index),
-        ``budget_step`` (its label), ``fidelity``, ``rms_err_uas``, ``rms_err_uas_unc``,
+        ``budget_step`` (its label), ``fidelity``, ``model`` (``spec`` or ``rotation``; solid
+        and dashed lines, full and pale bars), ``rms_err_uas``, ``rms_err_uas_unc``,
         ``formal_uas``.
     title : str
         Prefix of every panel title.
@@ -417,14 +428,14 @@ def plot_narrow_angle(out_dir: str | Path, table: pd.DataFrame, title: str = "")
         ax = fig.subplots()
         b = b.sort_values("value")
         steps = list(dict.fromkeys(b["budget_step"]))
-        fids = list(dict.fromkeys(b["fidelity"]))
-        w = 0.8 / len(fids)
-        for i, fid in enumerate(fids):
-            color, _, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
-            g = b[b["fidelity"] == fid].set_index("budget_step").reindex(steps)
-            x = np.arange(len(steps)) + (i - (len(fids) - 1) / 2) * w
-            ax.bar(x, g["rms_err_uas"], w, yerr=g["rms_err_uas_unc"], color=color, capsize=3,
-                   label=name)  # fmt: skip
+        groups = list(_narrow_groups(b))
+        w = 0.8 / len(groups)
+        for i, (name, color, _, filled, g) in enumerate(groups):
+            g = g.set_index("budget_step").reindex(steps)
+            x = np.arange(len(steps)) + (i - (len(groups) - 1) / 2) * w
+            ax.bar(x, g["rms_err_uas"], w, yerr=g["rms_err_uas_unc"], color=color,
+                   alpha=1.0 if filled else 0.45, capsize=3, label=name)  # fmt: skip
+        ax.set_yscale("log")
         ax.set_xticks(np.arange(len(steps)), steps, rotation=15, fontsize=8)
         ax.set_ylabel("target error per visit (µas)")
         ax.set_title(f"{title}: error budget (sources added one at a time)", fontsize=10)

@@ -93,8 +93,8 @@ def test_delays_change_only_with_the_model_version(current):
     key = platform_key()
     entry = {"fast": current["fast"], "full": current["full"]}
     hint = (
-        f"record in {HASHES.relative_to(ROOT)}: \"model_version\": \"{MODEL_VERSION}\" and "
-        f"under \"platforms\": {json.dumps({key: entry})}"
+        f'record in {HASHES.relative_to(ROOT)}: "model_version": "{MODEL_VERSION}" and '
+        f'under "platforms": {json.dumps({key: entry})}'
     )
     if recorded["model_version"] != MODEL_VERSION:
         pytest.fail(f"MODEL_VERSION is now {MODEL_VERSION}: {hint}")

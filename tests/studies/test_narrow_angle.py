@@ -37,16 +37,19 @@ def test_every_sweep_and_file(fast_study):
     _, out, s = fast_study
     t = pd.read_csv(out / "results.csv")
     counts = t.groupby("sweep").size().to_dict()
-    assert counts == {"dwell": 2, "walk": 4, "order": 4, "budget": len(BUDGET_STEPS)}
+    # Every row twice: the model §17 solution and the one with rotation terms.
+    n = len(BUDGET_STEPS)
+    assert counts == {"dwell": 2 * 2, "walk": 2 * 4, "order": 2 * 4, "budget": 2 * n}
+    assert set(t["model"]) == {"spec", "rotation"}
     assert (t["n_visits_solved"] == 2).all() and (t["fidelity"] == "fast").all()
     assert np.isfinite(t["rms_err_uas"]).all() and np.isfinite(t["formal_uas"]).all()
     # The order sweep refits one simulation.
     assert t[t["sweep"] == "order"]["point"].nunique() == 1
-    assert list(t[t["sweep"] == "order"]["order"]) == [0, 1, 2, 3]
+    assert list(t[t["sweep"] == "order"]["order"]) == [0, 1, 2, 3] * 2
     for name in ("na_dwell.png", "na_walk.png", "na_order.png", "na_budget.png", "summary.json"):
         assert (out / name).stat().st_size > 1000, name
     summary = json.loads((out / "summary.json").read_text())
-    assert [b["step"] for b in summary["budget"]] == [b[0] for b in BUDGET_STEPS]
+    assert [b["step"] for b in summary["budget"]] == [b[0] for b in BUDGET_STEPS] * 2
     # The nominal point, one more dwell, three more walk scales, five more budget steps.
     assert summary["simulations"]["n_tasks"] == 10
 
