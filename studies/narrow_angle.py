@@ -36,6 +36,10 @@ Options (``[study]`` table of a study file, or keyword arguments):
   rotation of each orientation's baseline about the line of sight, with the references fixing
   the frame's orientation too (docs/model/17_narrow_angle.md: a constant attitude error per
   orientation is otherwise absorbed, exactly, by the star offsets).
+- ``sweep_errors`` (None: :data:`SWEEP_ERRORS_DEFAULT`, the delay lines' zero points set to
+  zero): ``errors`` overrides of the dwell and walk sweeps only (``{}``: the configuration's
+  errors).  The budget and the order sweep always use the configuration's errors; rows say
+  which in the ``errors`` column (``config`` or ``sweep``).
 - ``batch`` (None: :func:`studies.mission.default_batch`), ``device`` ("cpu"),
   ``overwrite`` (false: refuse earlier runs made with another configuration or code).
 
@@ -71,6 +75,10 @@ SWEEPS = ("dwell", "walk", "order", "budget")
 #: Solution models: "spec" (model §17: offsets and a polynomial per orientation) and
 #: "rotation" (also a rotation of each orientation's baseline about the line of sight).
 MODELS = ("spec", "rotation")
+#: The ``errors`` overrides of the dwell and walk sweeps by default: the delay lines' fixed
+#: zero points calibrated (zero).  Left in, their static attitude error dominates every point
+#: of those sweeps (the error budget shows it) and hides what the sweeps are about.
+SWEEP_ERRORS_DEFAULT = {"delay_line_zero_sigma_m": 0.0}
 DEFAULTS: dict[str, Any] = {
     "sweeps": list(SWEEPS),
     "dwell_s": [5.0, 10.0, 30.0, 60.0],
@@ -79,6 +87,7 @@ DEFAULTS: dict[str, Any] = {
     "fidelities": ["full", "fast"],
     "full_sweeps": list(SWEEPS),
     "models": list(MODELS),
+    "sweep_errors": None,
     "batch": None,
     "device": "cpu",
     "overwrite": False,
@@ -133,6 +142,10 @@ def _validate(options: dict[str, Any]) -> dict[str, Any]:
     if not ms or any(m not in MODELS for m in ms) or len(set(ms)) != len(ms):
         raise ValueError(f"study option models = {ms!r}: distinct values among {MODELS}")
     o["models"] = ms
+    se = SWEEP_ERRORS_DEFAULT if o["sweep_errors"] is None else o["sweep_errors"]
+    if not isinstance(se, dict):
+        raise ValueError(f"study option sweep_errors = {se!r}: a table of [errors] keys")
+    o["sweep_errors"] = dict(se)
     b = o["batch"]
     if not (b is None or (isinstance(b, int) and 1 <= b <= 100_000)):
         raise ValueError(f"study option batch = {b!r}: an integer from 1 to 100000")
@@ -148,29 +161,33 @@ def _points(cfg: Config, o: dict[str, Any]) -> dict[str, dict[str, Any]]:
     """
     na = cfg.narrow_angle
     nominal = (float(na.dwell_s), 1.0, len(BUDGET_STEPS) - 1)
-    wanted: list[tuple[str, Any, tuple[float, float, int]]] = []
+    sw = "sweep" if o["sweep_errors"] else "config"
+    wanted: list[tuple[str, Any, tuple[float, float, int, str]]] = []
     if "dwell" in o["sweeps"]:
-        wanted += [("dwell", d, (d, 1.0, nominal[2])) for d in o["dwell_s"]]
+        wanted += [("dwell", d, (d, 1.0, nominal[2], sw)) for d in o["dwell_s"]]
     if "walk" in o["sweeps"]:
-        wanted += [("walk", w, (nominal[0], w, nominal[2])) for w in o["walk_scale"]]
+        wanted += [("walk", w, (nominal[0], w, nominal[2], sw)) for w in o["walk_scale"]]
     if "budget" in o["sweeps"]:
-        wanted += [("budget", b, (nominal[0], 1.0, b))
+        wanted += [("budget", b, (nominal[0], 1.0, b, "config"))
                    for b in range(len(BUDGET_STEPS))]  # fmt: skip
     if "order" in o["sweeps"] or not wanted:
-        wanted.append(("order", None, nominal))
+        wanted.append(("order", None, (*nominal, "config")))
     points: dict[str, dict[str, Any]] = {}
     for fid in o["fidelities"]:
-        for sweep, value, (dwell, walk, step) in wanted:
+        for sweep, value, (dwell, walk, step, errs) in wanted:
             if fid == "full" and sweep not in o["full_sweeps"]:
                 continue
             label = f"{fid}-dwell{dwell:g}-walk{walk:g}-budget{step}"
+            label += "-sweeperrors" if errs == "sweep" else ""
             if label not in points:
                 errors = {**budget_overrides(cfg, step)}
                 errors["gauge_walk_m"] = errors["gauge_walk_m"] * walk
                 errors["delay_line_walk_m"] = errors["delay_line_walk_m"] * walk
+                if errs == "sweep":
+                    errors.update(o["sweep_errors"])
                 c = cfg.with_overrides(narrow_angle={"dwell_s": dwell}, errors=errors)
                 points[label] = dict(label=label, fidelity=fid, dwell_s=dwell, walk_scale=walk,
-                                     budget_step=step, cfg=c, uses=[])  # fmt: skip
+                                     budget_step=step, errors=errs, cfg=c, uses=[])  # fmt: skip
             points[label]["uses"].append((sweep, value))
     return points
 
@@ -264,7 +281,8 @@ def _fit_rows(
 def _row(p: dict, sweep: str, value: Any, model: str, order: int, s: dict) -> dict:
     return {
         "sweep": sweep, "value": float(order if sweep == "order" else value),
-        "fidelity": p["fidelity"], "model": model, "dwell_s": p["dwell_s"],
+        "fidelity": p["fidelity"], "model": model, "errors": p["errors"],
+        "dwell_s": p["dwell_s"],
         "walk_scale": p["walk_scale"], "budget_step": BUDGET_STEPS[p["budget_step"]][0],
         "order": order, "point": p["label"],
         **{k: (math.nan if v is None else v) for k, v in s.items()

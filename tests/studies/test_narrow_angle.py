@@ -50,8 +50,11 @@ def test_every_sweep_and_file(fast_study):
         assert (out / name).stat().st_size > 1000, name
     summary = json.loads((out / "summary.json").read_text())
     assert [b["step"] for b in summary["budget"]] == [b[0] for b in BUDGET_STEPS] * 2
-    # The nominal point, one more dwell, three more walk scales, five more budget steps.
-    assert summary["simulations"]["n_tasks"] == 10
+    # The budget's six steps (the last is the nominal point), and with the delay lines' zero
+    # points calibrated (the dwell and walk sweeps' default) two dwells and three more walks.
+    assert summary["simulations"]["n_tasks"] == 11
+    assert set(t[t["sweep"].isin(["dwell", "walk"])]["errors"]) == {"sweep"}
+    assert set(t[t["sweep"].isin(["budget", "order"])]["errors"]) == {"config"}
 
 
 def test_budget_steps_are_cumulative():
