@@ -659,6 +659,11 @@ def _join(delays: pd.DataFrame, schedule: dict, rotation: bool = False) -> pd.Da
         ("delay table", delays, _DELAY_COLUMNS),
     ):
         missing = [c for c in cols if c not in df.columns]
+        if name.startswith("schedule") and "visit_id" in missing:
+            raise ValueError(
+                "not a narrow-angle schedule (made with schedule.mode = 'narrow_angle'): its "
+                f"observation table lacks {', '.join(missing)}"
+            )
         if missing:
             why = " (the boresights are needed with rotation=True)" if rotation else ""
             raise ValueError(f"{name} lacks column(s) {', '.join(missing)}{why}")

@@ -296,6 +296,10 @@ def narrow_angle_fit(
         int | None,
         typer.Option("--order", help="Polynomial order per orientation (default: the config's)."),
     ] = None,
+    rotation: Annotated[
+        bool,
+        typer.Option("--rotation", help="Also fit each orientation's baseline rotation (yaw)."),
+    ] = False,
     force: ForceOpt = False,
 ):
     """Per-visit narrow-angle solution of a delay file, scored against the truth (model §17)."""
@@ -306,7 +310,7 @@ def narrow_angle_fit(
         if order is None:
             meta = read_schedule(schedule)["meta"]
             order = _config_from_meta(meta).narrow_angle.order
-        s = run_narrow_fit(delays, schedule, out, order=order, overwrite=force)
+        s = run_narrow_fit(delays, schedule, out, order=order, overwrite=force, rotation=rotation)
     except (*run_errors(), FileExistsError) as exc:
         fail(str(exc))
 
@@ -315,7 +319,8 @@ def narrow_angle_fit(
         return "n/a" if v is None else format(v, fmt)
 
     typer.echo(
-        f"narrow-angle fit (order {s['order']}): {s['n_visits_solved']} of {s['n_visits']} "
+        f"narrow-angle fit (order {s['order']}{', rotation terms' if rotation else ''}): "
+        f"{s['n_visits_solved']} of {s['n_visits']} "
         f"visits solved, {s['n_obs']} observations ({s['n_excluded']} excluded)\n"
         f"  target error per visit (RMS): xi {f('rms_err_xi_uas')} +- {f('rms_err_xi_uas_unc')}"
         f" uas, eta {f('rms_err_eta_uas')} +- {f('rms_err_eta_uas_unc')} uas; formal "

@@ -89,6 +89,9 @@ def world(tmp_path_factory):
     for name, edit in edits.items():
         _edit_parquet(delays, d / f"delays_{name}.parquet", edit)
     (d / "not_parquet.parquet").write_text("not a table\n")
+    (d / "narrow_conflict.toml").write_text(
+        '[schedule]\nmode = "narrow_angle"\nintegration_s = 20.0\n'
+    )
     (d / "a_file").write_text("x\n")
     cal = json.loads((ROOT / "fastsim" / "data" / "white_light_calibration.json").read_text())
     cal["A_nm"] = float("nan")
@@ -306,6 +309,31 @@ def _cases(d: Path):
             gf + ["--delays", str(d / "delays_nocol.parquet"), "--out", "o"],
             [s],
         ),
+        "narrow fit grid schedule": (
+            ["narrow-angle-fit", "--schedule", s, "--delays", dl, "--out", "o"],
+            [s, r],
+        ),
+        "narrow fit order 7": (
+            ["narrow-angle-fit", "--schedule", s, "--delays", dl, "--out", "o", "--order", "7"],
+            [s, r],
+        ),
+        "narrow timing conflict": (
+            ["schedule", "--config", str(d / "narrow_conflict.toml"), "--out", "o"],
+            [],
+        ),
+        "narrow study dwell 3": (
+            [
+                "study",
+                "narrow-angle",
+                "--config",
+                str(CONFIGS / "narrow_angle_test.toml"),
+                "--out",
+                "o",
+                "--option",
+                "dwell_s=[3.0]",
+            ],
+            [],
+        ),  # fmt: skip
         "gridfit other schedule": (
             ["gridfit", "--schedule", str(d / "sched_other"), "--delays", dl, "--out", "o"],
             [d / "sched_other", r],
@@ -481,6 +509,10 @@ EXPECT = {
     "gridfit sigma 0": "non-positive formal error(s) (obs_id 2)",
     "gridfit tile mismatch": "B_reg varies inside tile(s) 1",
     "gridfit missing column": "lacks column(s) sigma_m",
+    "narrow fit grid schedule": "not a narrow-angle schedule",
+    "narrow fit order 7": "order = 7: allowed range 0..6",
+    "narrow timing conflict": "schedule.integration_s = 20.0 (derived: 30.0)",
+    "narrow study dwell 3": "dwell_s = [3.0]",
     "gridfit other schedule": "was made from schedule",
     "gridfit out is a file": "is a file, not a folder",
     "gridfit out is a run": "holds the outputs of a run",
