@@ -242,8 +242,17 @@ def _tasks(points: dict, scheds: dict, seed: int, o: dict) -> list[TaskSpec]:
         dwell = json.loads(t.params["config_json"])["narrow_angle"]["dwell_s"]
         cost.append(dwell * (1.0 if t.params["fidelity"] == "full" else 0.02))
     order = np.argsort(-np.asarray(cost), kind="stable")
-    return [TaskSpec(task_id=i, kind=tasks[k].kind, params=tasks[k].params)
-            for i, k in enumerate(order)]  # fmt: skip
+    # Ids from the simulation's label and first observation, not from the position in the
+    # list, so that a rerun with other sweep values reuses every simulation it shares.
+    return [TaskSpec(task_id=_task_id(tasks[k].params), kind=tasks[k].kind,
+                     params=tasks[k].params) for k in order]  # fmt: skip
+
+
+def _task_id(params: dict) -> int:
+    import hashlib
+
+    key = f"{params['label']}:{params['obs_ids'][0]}:{len(params['obs_ids'])}"
+    return int(hashlib.sha256(key.encode()).hexdigest()[:12], 16)
 
 
 def _write_point(out: Path, p: dict, delays: pd.DataFrame, seed: int, digest: str) -> Path:

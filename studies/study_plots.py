@@ -359,10 +359,14 @@ def _narrow_groups(t: pd.DataFrame):
     """(label, colour, marker, filled, rows) per fidelity and solution model."""
     if "model" not in t:
         t = t.assign(model="spec")
-    for (fid, model), g in t.groupby(["fidelity", "model"], sort=False):
-        color, marker, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
-        suffix = "" if model == "spec" else " + rotation terms"
-        yield f"{name}{suffix}", color, marker, model == "spec", g
+    for fid in dict.fromkeys(t["fidelity"]):
+        for model in sorted(set(t["model"]), key=lambda m: (m != "spec", m)):
+            g = t[(t["fidelity"] == fid) & (t["model"] == model)]
+            if len(g) == 0:
+                continue
+            color, marker, name = _FID_STYLE.get(fid, ("tab:green", "^", fid))
+            suffix = "" if model == "spec" else " + rotation terms"
+            yield f"{name}{suffix}", color, marker, model == "spec", g
 
 
 def _narrow_panel(ax, table: pd.DataFrame, sweep: str, xlabel: str, log_x: bool) -> None:

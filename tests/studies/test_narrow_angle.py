@@ -89,6 +89,15 @@ def test_rerun_resumes(fast_study):
     assert s["rows"] == first["rows"]
 
 
+def test_another_sweep_value_reuses_the_shared_simulations(tmp_path):
+    cfg = load_config(CFG)
+    kw = dict(scheduler="synchronous", progress=False, fidelities=["fast"], sweeps=["dwell"])
+    first = run_narrow_angle(cfg, tmp_path, cfg.run.seed, dwell_s=[5.0], **kw)
+    s = run_narrow_angle(cfg, tmp_path, cfg.run.seed, dwell_s=[5.0, 10.0], **kw)
+    assert first["simulations"]["n_tasks"] == 1
+    assert (s["simulations"]["n_tasks"], s["simulations"]["n_tasks_skipped"]) == (2, 1)
+
+
 def test_bad_options_write_nothing(tmp_path):
     cfg = load_config(CFG)
     with pytest.raises(ValueError, match="dwell_s"):
