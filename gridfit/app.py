@@ -277,6 +277,11 @@ def _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config, seed, baselin
     except FileNotFoundError as exc:
         raise ValueError(str(exc)) from None
     meta = sched["meta"]
+    if "visit_id" in sched["obs_apriori"].columns:
+        raise ValueError(
+            f"schedule directory {str(sdir)!r} is a narrow-angle schedule (model §17): solve it "
+            "visit by visit with simsim narrow-angle-fit, not with the global grid solution"
+        )
     cfg = _resolve_config(config, sdir, meta)
     if baseline_length is not None:
         if baseline_length not in BASELINE_OPTIONS:

@@ -41,6 +41,9 @@ from studies.wl_bias import run_wl_bias
 
 __all__ = ["STUDIES", "run_study"]
 
+#: The studies of the global grid campaign (they refuse a narrow-angle configuration).
+GRID_STUDIES = ("uncalibrated-delay", "knee", "calibration")
+
 #: Every packaged study by its command-line name.
 STUDIES: dict[str, Callable[..., dict[str, Any]]] = {
     "uncalibrated-delay": run_uncalibrated,
@@ -106,6 +109,11 @@ def run_study(
         cfg, file_options = load_study_config(cfg)
     elif not isinstance(cfg, Config):
         raise TypeError(f"cfg must be a Config or a path, got {type(cfg).__name__}")
+    if name in GRID_STUDIES and cfg.schedule.mode != "grid":
+        raise ValueError(
+            f"study {name!r} needs a grid configuration (schedule.mode = 'grid'); this one has "
+            f"schedule.mode = {cfg.schedule.mode!r} (its study is narrow-angle)"
+        )
     opts = merge_options(file_options, options)
     seed = cfg.run.seed if seed is None else int(seed)
     if seed != cfg.run.seed:

@@ -55,7 +55,7 @@ def _edit_parquet(src: Path, dst: Path, edit) -> None:
 @pytest.fixture(scope="module")
 def world(tmp_path_factory):
     """A small schedule, a second schedule, a surrogate run and altered copies of their files."""
-    from fullsim.mission.config import dump_config
+    from fullsim.mission.config import dump_config, load_config
     from studies.common import load_study_config, make_schedule_dir
     from studies.mission import run_mission
 
@@ -64,6 +64,8 @@ def world(tmp_path_factory):
     (d / "small.toml").write_text(dump_config(cfg))
     make_schedule_dir(cfg, 5, d / "sched", plot=False)
     make_schedule_dir(cfg, 6, d / "sched_other", plot=False)
+    make_schedule_dir(load_config(CONFIGS / "narrow_angle_test.toml"), 5, d / "na_sched",
+                      plot=False)  # fmt: skip
     run_mission(cfg, 5, "fast", d / "sched", d / "run", tiles=np.arange(40), batch=512,
                 scheduler="synchronous", progress=False)  # fmt: skip
     delays = d / "run" / "delays.parquet"
@@ -321,6 +323,22 @@ def _cases(d: Path):
             ["schedule", "--config", str(d / "narrow_conflict.toml"), "--out", "o"],
             [],
         ),
+        "gridfit narrow schedule": (
+            [
+                "gridfit",
+                "--schedule",
+                str(d / "na_sched"),
+                "--synthetic-sigma-nm",
+                "1",
+                "--out",
+                "o",
+            ],
+            [d / "na_sched"],
+        ),
+        "grid study narrow config": (
+            ["study", "knee", "--config", str(CONFIGS / "narrow_angle_test.toml"), "--out", "o"],
+            [],
+        ),
         "narrow study dwell 3": (
             [
                 "study",
@@ -513,6 +531,8 @@ EXPECT = {
     "narrow fit order 7": "order = 7: allowed range 0..6",
     "narrow timing conflict": "schedule.integration_s = 20.0 (derived: 30.0)",
     "narrow study dwell 3": "dwell_s = [3.0]",
+    "gridfit narrow schedule": "is a narrow-angle schedule",
+    "grid study narrow config": "needs a grid configuration",
     "gridfit other schedule": "was made from schedule",
     "gridfit out is a file": "is a file, not a folder",
     "gridfit out is a run": "holds the outputs of a run",
