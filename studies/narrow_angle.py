@@ -37,9 +37,9 @@ Options (``[study]`` table of a study file, or keyword arguments):
   the frame's orientation too (docs/model/17_narrow_angle.md: a constant attitude error per
   orientation is otherwise absorbed, exactly, by the star offsets).
 - ``sweep_errors`` (None: :data:`SWEEP_ERRORS_DEFAULT`, the delay lines' zero points set to
-  zero): ``errors`` overrides of the dwell and walk sweeps only (``{}``: the configuration's
-  errors).  The budget and the order sweep always use the configuration's errors; rows say
-  which in the ``errors`` column (``config`` or ``sweep``).
+  zero): ``errors`` overrides of the dwell, walk and order sweeps (``{}``: the
+  configuration's errors).  The budget always uses the configuration's errors; rows say which
+  in the ``errors`` column (``config`` or ``sweep``).
 - ``batch`` (None: :func:`studies.mission.default_batch`), ``device`` ("cpu"),
   ``overwrite`` (false: refuse earlier runs made with another configuration or code).
 
@@ -75,7 +75,7 @@ SWEEPS = ("dwell", "walk", "order", "budget")
 #: Solution models: "spec" (model §17: offsets and a polynomial per orientation) and
 #: "rotation" (also a rotation of each orientation's baseline about the line of sight).
 MODELS = ("spec", "rotation")
-#: The ``errors`` overrides of the dwell and walk sweeps by default: the delay lines' fixed
+#: The ``errors`` overrides of the dwell, walk and order sweeps by default: the delay lines' fixed
 #: zero points calibrated (zero).  Left in, their static attitude error dominates every point
 #: of those sweeps (the error budget shows it) and hides what the sweeps are about.
 SWEEP_ERRORS_DEFAULT = {"delay_line_zero_sigma_m": 0.0}
@@ -171,7 +171,7 @@ def _points(cfg: Config, o: dict[str, Any]) -> dict[str, dict[str, Any]]:
         wanted += [("budget", b, (nominal[0], 1.0, b, "config"))
                    for b in range(len(BUDGET_STEPS))]  # fmt: skip
     if "order" in o["sweeps"] or not wanted:
-        wanted.append(("order", None, (*nominal, "config")))
+        wanted.append(("order", None, (*nominal, sw)))
     points: dict[str, dict[str, Any]] = {}
     for fid in o["fidelities"]:
         for sweep, value, (dwell, walk, step, errs) in wanted:

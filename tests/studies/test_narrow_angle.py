@@ -50,11 +50,11 @@ def test_every_sweep_and_file(fast_study):
         assert (out / name).stat().st_size > 1000, name
     summary = json.loads((out / "summary.json").read_text())
     assert [b["step"] for b in summary["budget"]] == [b[0] for b in BUDGET_STEPS] * 2
-    # The budget's six steps (the last is the nominal point), and with the delay lines' zero
-    # points calibrated (the dwell and walk sweeps' default) two dwells and three more walks.
+    # The budget's six steps (the last is the configuration itself), and with the delay lines'
+    # zero points calibrated (the default of the other sweeps) two dwells and three more walks.
     assert summary["simulations"]["n_tasks"] == 11
-    assert set(t[t["sweep"].isin(["dwell", "walk"])]["errors"]) == {"sweep"}
-    assert set(t[t["sweep"].isin(["budget", "order"])]["errors"]) == {"config"}
+    assert set(t[t["sweep"].isin(["dwell", "walk", "order"])]["errors"]) == {"sweep"}
+    assert set(t[t["sweep"] == "budget"]["errors"]) == {"config"}
 
 
 def test_budget_steps_are_cumulative():
@@ -71,7 +71,7 @@ def test_budget_steps_are_cumulative():
 
 def test_study_delays_equal_a_direct_run(fast_study, tmp_path):
     cfg, out, _ = fast_study
-    label = "fast-dwell5-walk1-budget5"
+    label = "fast-dwell5-walk1-budget5"  # the configuration itself: the budget's last step
     study = read_parquet(out / "points" / label / "delays.parquet")
     run_mission(cfg, cfg.run.seed, "fast", out / "schedule" / "dwell5", tmp_path / "run",
                 scheduler="synchronous", progress=False)  # fmt: skip
