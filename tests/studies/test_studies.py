@@ -452,7 +452,8 @@ def test_unknown_study_and_options_are_refused(tmp_path):
         run_study("knee", None, tmp_path, cases=["field-nowhere"])
     assert not any(tmp_path.iterdir())
     assert set(STUDIES) == {
-        "uncalibrated-delay", "white-light-bias", "feed-forward", "calibration", "knee"
+        "uncalibrated-delay", "white-light-bias", "feed-forward", "calibration", "knee",
+        "narrow-angle",
     }  # fmt: skip
 
 
