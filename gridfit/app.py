@@ -68,8 +68,12 @@ def _resolve_config(config, schedule_dir: Path, meta: dict) -> Config:
     return Config()
 
 
-def _read_delays(path: Path) -> tuple[pd.DataFrame, dict | None]:
-    """The delay table and its provenance (None for a file without SIMsim metadata)."""
+def read_delays(path: Path) -> tuple[pd.DataFrame, dict | None]:
+    """The delay table and its provenance (None for a file without SIMsim metadata).
+
+    The one reader of delay files in the grid fit and the narrow-angle fit: a missing or
+    unreadable file is a ``ValueError`` naming it.
+    """
     from fullsim.mission.io import read_parquet, read_provenance
 
     if not path.is_file():
@@ -184,7 +188,7 @@ def run_gridfit(
     tiles_true = None
     delays_meta = digest = None
     if delays_path is not None:
-        delays, delays_meta = _read_delays(Path(delays_path))
+        delays, delays_meta = read_delays(Path(delays_path))
         digest = schedule_digest(schedule_dir)
         source = {"delays": str(delays_path)}
     else:

@@ -1016,22 +1016,10 @@ def fit_narrow_angle(
 
 def _read_inputs(delays_path, schedule_dir):
     """The delay table, its provenance (None without one), the schedule and its digest."""
-    from fullsim.mission.io import read_parquet, read_provenance
     from fullsim.mission.schedule import read_schedule, schedule_digest
+    from gridfit.app import read_delays
 
-    path = Path(delays_path)
-    if not path.is_file():
-        raise ValueError(f"delay file {str(path)!r} does not exist")
-    try:
-        delays = read_parquet(path)
-    except Exception as exc:  # pyarrow raises several types for a file that is not Parquet
-        raise ValueError(
-            f"delay file {str(path)!r} is not a readable Parquet table: {exc}"
-        ) from None
-    try:
-        delays_meta = read_provenance(path)
-    except ValueError:
-        delays_meta = None
+    delays, delays_meta = read_delays(Path(delays_path))
     sched = read_schedule(schedule_dir)
     return delays, delays_meta, sched, schedule_digest(schedule_dir)
 

@@ -38,10 +38,10 @@ import pandas as pd
 from fullsim.mission.config import Config
 from fullsim.mission.rng import stream
 from fullsim.mission.sky import (
-    ARCSEC_RAD,
     MAS_RAD,
     YEAR_S,
     catalog_params,
+    draw_motions_and_apriori,
     east_north,
     position_of_date,
     sun_direction,
@@ -140,24 +140,9 @@ def _catalogs(cfg: Config, seed: int, centres: np.ndarray) -> tuple[pd.DataFrame
     role = np.arange(n_f) % (1 + na.n_ref)
     mag = np.concatenate([np.where(role == 0, na.target_mag, na.ref_mag),
                           np.full(sky.n_guide, sky.guide_mag)])  # fmt: skip
-    g = stream(seed, "narrow.catalog.truth")
-    pm_l = g.normal(0.0, sky.pm_sigma_mas_per_yr, n)
-    pm_b = g.normal(0.0, sky.pm_sigma_mas_per_yr, n)
-    plx = g.uniform(sky.plx_min_mas, sky.plx_max_mas, n)
-    truth = pd.DataFrame({
-        "star_id": np.arange(n, dtype=np.int64), "is_guide": is_guide, "mag": mag,
-        "lon_rad": lon, "lat_rad": lat, "pm_lon_mas_per_yr": pm_l, "pm_lat_mas_per_yr": pm_b,
-        "plx_mas": plx,
-    })  # fmt: skip
-    a = stream(seed, "narrow.catalog.apriori")
-    err = np.where(is_guide, sky.guide_pos_err_arcsec, sky.grid_pos_err_arcsec) * ARCSEC_RAD
-    apriori = truth.copy()
-    apriori["lon_rad"] = np.mod(lon + a.normal(0.0, 1.0, n) * err / np.cos(lat), 2.0 * np.pi)
-    apriori["lat_rad"] = np.clip(lat + a.normal(0.0, 1.0, n) * err, -np.pi / 2, np.pi / 2)
-    apriori["pm_lon_mas_per_yr"] = pm_l + a.normal(0.0, sky.pm_err_mas_per_yr, n)
-    apriori["pm_lat_mas_per_yr"] = pm_b + a.normal(0.0, sky.pm_err_mas_per_yr, n)
-    apriori["plx_mas"] = plx + a.normal(0.0, sky.plx_err_mas, n)
-    return truth, apriori
+    return draw_motions_and_apriori(sky, stream(seed, "narrow.catalog.truth"),
+                                    stream(seed, "narrow.catalog.apriori"), lon, lat, mag,
+                                    is_guide)  # fmt: skip
 
 
 def _dwell_table(cfg: Config, seed: int, t_visit: np.ndarray, orient_s: float) -> pd.DataFrame:

@@ -29,6 +29,7 @@ __all__ = [
     "position_of_date",
     "position_partials",
     "make_catalogs",
+    "draw_motions_and_apriori",
     "catalog_params",
 ]
 
@@ -209,9 +210,38 @@ def make_catalogs(sky, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
     lon = g.uniform(0.0, 2.0 * np.pi, n)
     lat = np.arcsin(g.uniform(-1.0, 1.0, n))
     mag = np.where(is_guide, sky.guide_mag, g.uniform(sky.grid_mag_min, sky.grid_mag_max, n))
-    pm_l = g.normal(0.0, sky.pm_sigma_mas_per_yr, n)
-    pm_b = g.normal(0.0, sky.pm_sigma_mas_per_yr, n)
-    plx = g.uniform(sky.plx_min_mas, sky.plx_max_mas, n)
+    return draw_motions_and_apriori(sky, g, stream(seed, "catalog.apriori"), lon, lat, mag,
+                                    is_guide)  # fmt: skip
+
+
+def draw_motions_and_apriori(sky, g_truth, g_apriori, lon, lat, mag, is_guide):
+    """Truth and a-priori catalogs of stars at given positions (model §2).
+
+    Draws, in this order, the truth proper motions (N(0, σ) per component) and parallaxes
+    (uniform) from ``g_truth``, then the a-priori errors (positions per coordinate in λ cos β
+    and β, proper motions, parallax) from ``g_apriori``.  Grid mode (:func:`make_catalogs`) and
+    narrow-angle mode (:mod:`fullsim.mission.narrow`) share it.
+
+    Parameters
+    ----------
+    sky : fullsim.mission.config.SkySection
+    g_truth, g_apriori : numpy.random.Generator
+    lon, lat : ndarray[N]
+        Truth positions at t_ref, rad.
+    mag : ndarray[N]
+        Magnitudes.
+    is_guide : ndarray[N] of bool
+        Guide stars (their a-priori position error is ``guide_pos_err_arcsec``).
+
+    Returns
+    -------
+    truth, apriori : DataFrame
+        The catalog tables of :func:`make_catalogs`.
+    """
+    n = len(lon)
+    pm_l = g_truth.normal(0.0, sky.pm_sigma_mas_per_yr, n)
+    pm_b = g_truth.normal(0.0, sky.pm_sigma_mas_per_yr, n)
+    plx = g_truth.uniform(sky.plx_min_mas, sky.plx_max_mas, n)
     truth = pd.DataFrame(
         {
             "star_id": np.arange(n, dtype=np.int64),
@@ -224,7 +254,7 @@ def make_catalogs(sky, seed: int) -> tuple[pd.DataFrame, pd.DataFrame]:
             "plx_mas": plx,
         }
     )
-    a = stream(seed, "catalog.apriori")
+    a = g_apriori
     pos_err_rad = np.where(is_guide, sky.guide_pos_err_arcsec, sky.grid_pos_err_arcsec) * ARCSEC_RAD
     d_lon_cos = a.normal(0.0, 1.0, n) * pos_err_rad
     d_lat = a.normal(0.0, 1.0, n) * pos_err_rad
