@@ -25,9 +25,17 @@ import torch
 from fastsim.law import WhiteLightLaw, load_law
 from fullsim.batch import BatchResult, delay_table, prepare_batch
 from fullsim.dp import Processing, regularised_delay
-from fullsim.gen import gen_block
+from fullsim.gen import BlockGen
 from fullsim.mission.config import Config
-from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS, metrology
+from fullsim.whpert import (
+    N_GAUGE,
+    N_LINES,
+    N_WALK,
+    WALK_KNOT_MS,
+    gauge_errors_mapped,
+    gauge_metrology,
+    line_metrology,
+)
 
 __all__ = ["simulate_batch_fast", "fast_steps"]
 
@@ -50,27 +58,39 @@ def fast_steps(cfg: Config) -> tuple[int, int, int]:
 CHUNK_STEPS = 50
 
 
-def _chunk(su, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max):
-    """GEN, PERT and DP for the k steps from ``j0`` (normals ``z[name] [B, k, ...]``); returns
-    the regularised delay of every step of the chunk and its true value ``[B, k]``, and
-    raises ``clos_max`` in place."""
-    k = walk.shape[1]
-    g = gen_block(su.static, j0, k, su.geometry)
+def _chunk(su, gen, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max):
+    """GEN, PERT and DP for the k steps from ``j0`` (normals ``z[name] [B, k, ...]``, walks
+    ``walk`` from :func:`_block_walk`); returns the regularised delay of every step of the
+    chunk and its true value ``[B, k]``, and raises ``clos_max`` in place.
+
+    The first step of an observation is solved from explicit gauge lengths; every later step
+    takes them mapped by DP's linear map (:meth:`fullsim.dp.Processing.gauge_map`), applied to
+    each part of the measurement separately (the truth's tabulated sinusoids in GEN, the white
+    errors and the walks in WHPERT): no ``[B, k, 38]`` gauge array is formed.
+    """
+    walk_lines, walk_gauges, walk_first = walk
+    k = walk_lines.shape[1]
+    d_exp = torch.empty(walk_lines.shape[:2], dtype=walk_lines.dtype, device=walk_lines.device)
+    gauge_map = proc.gauge_map()
+    g = gen(j0, k, gauge_map=gauge_map)
     # PERT: the delay line sits on the true delay; measured = metrology + white light.
-    gauge_meas, line_meas, roll_meas = metrology(
-        su, g.gauge_m, g.delay_m[..., :3], g.roll_rad, walk, z["gauge"], z["line"], z["roll"],
-        white_scale=scale,
-    )  # fmt: skip
-    measured = line_meas + sig_wl[:, None] * z["white_light"]
-    d_exp = torch.empty_like(roll_meas)
+    line_meas, roll_meas = line_metrology(
+        su, g.delay_m[..., :3], g.roll_rad, walk_lines, z["line"], z["roll"], white_scale=scale
+    )
+    guides = line_meas[..., 1:] + sig_wl[:, None, 1:] * z["white_light"][..., 1:]
     first = 1 if proc.first else 0
     if first:
-        d_exp[:, 0], closure = proc.step(gauge_meas[:, 0], measured[:, 0, 1:], roll_meas[:, 0])
+        gauge0 = gauge_metrology(
+            su, gen(j0, 1).gauge_m[:, 0], walk_first, z["gauge"][:, 0], white_scale=scale
+        )
+        d_exp[:, 0], closure = proc.step(gauge0, guides[:, 0], roll_meas[:, 0])
         torch.maximum(clos_max, closure, out=clos_max)
     if k > first:
-        d_exp[:, first:], closure = proc.step_block(
-            gauge_meas[:, first:], measured[:, first:, 1:], roll_meas[:, first:]
+        s = slice(first, k)
+        gauges = g.gauge_m[:, s] + gauge_errors_mapped(
+            su, gauge_map, walk_gauges[:, s], z["gauge"][:, s], white_scale=scale
         )
+        d_exp[:, s], closure = proc.step_block(gauges, guides[:, s], roll_meas[:, s])
         torch.maximum(clos_max, closure.max(dim=1).values, out=clos_max)
     # ⟨d_line,meas⟩ + δd_wl − ⟨d_expected⟩ over one step, then + B_reg·S_cat.
     diff = (line_meas[..., 0] - d_exp) + sig_wl[:, None, 0] * z["white_light"][..., 0]
@@ -78,17 +98,35 @@ def _chunk(su, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max):
     return dreg, g.delay_m[..., 0] - g.delay_m[..., 3]
 
 
-def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk, dev):
-    """Walk values ``[B, k, 41]`` at the centres of steps ``j0 … j0 + k − 1``: the bridge is
-    advanced knot by knot (``z_walk[:, q]`` for the q-th knot of the block) as the step loop
-    would, each knot's steps interpolated at once."""
-    out = []
+def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk, gauge_map):
+    """Walks at the centres of steps ``j0 … j0 + k − 1``: the bridge is advanced knot by knot
+    (``z_walk[:, q]`` for the q-th knot of the block) as the step loop would, and each knot's
+    steps interpolated at once.
+
+    Returns
+    -------
+    lines : Tensor[B, k, 3]
+        The delay-line channels, m.
+    gauges : Tensor[B, k, P]
+        The gauge channels mapped by ``gauge_map [38, P]``: a walk is linear between knots, so
+        the knots are mapped (one product per observation and knot) and then interpolated.
+    first : Tensor[B, 38] or None
+        The gauge channels at step 0 (``j0 == 0``), for the first step's explicit gauges.
+    """
+    lines, gauges, first = [], [], None
     for q, a in enumerate(range(0, k, knot)):
         j = j0 + a
         walk.advance(min(j + knot, n_steps) * tau * 1e-3, z_walk[:, q])
-        steps = torch.arange(j, j0 + min(a + knot, k), dtype=torch.float64, device=dev)
-        out.append(walk.at_many((steps + 0.5) * tau * 1e-3))
-    return torch.cat(out, dim=1)
+        steps = torch.arange(j, j0 + min(a + knot, k), dtype=torch.float64, device=walk.sig.device)
+        t_s = (steps + 0.5) * tau * 1e-3
+        w = ((t_s - walk.t_prev) / (walk.t_next - walk.t_prev))[None, :, None]
+        ends = torch.stack([walk.prev, walk.next - walk.prev], dim=1)  # [B, 2, 41]
+        mapped = ends[..., :N_GAUGE] @ gauge_map.expand(ends.shape[0], -1, -1)  # [B, 2, P]
+        gauges.append(mapped[:, :1] + w * mapped[:, 1:])
+        lines.append(ends[:, :1, N_GAUGE:] + w * ends[:, 1:, N_GAUGE:])
+        if j == 0:
+            first = walk.at_many(t_s[:1])[:, 0, :N_GAUGE]
+    return torch.cat(lines, dim=1), torch.cat(gauges, dim=1), first
 
 
 def simulate_batch_fast(
@@ -156,16 +194,20 @@ def simulate_batch_fast(
     # Each stream continues across draws, so the block length changes no number.
     per_block = chunk * max(1, 1000 // (chunk * tau))
     nz = su.noise
+    gen = BlockGen(su.static, n_steps, su.geometry)
     for j0 in range(0, n_steps, per_block):
         k = min(per_block, n_steps - j0)
         z = {name: nz.draw(name, (k, n)) for name, n in (("gauge", N_GAUGE), ("line", N_LINES))}
         z["roll"] = nz.draw("roll", (k,))
         z["white_light"] = nz.draw("white_light", (k, 3))
         z_walk = nz.draw("walk", (-(-k // knot), N_WALK))
-        walk = _block_walk(su.walk, j0, k, knot, n_steps, tau, z_walk, dev)
+        lines, gauges, first = _block_walk(
+            su.walk, j0, k, knot, n_steps, tau, z_walk, proc.gauge_map()
+        )
         for c0 in range(0, k, chunk):
             sl = slice(c0, min(c0 + chunk, k))
-            d, t = _chunk(su, proc, j0 + c0, {n: v[:, sl] for n, v in z.items()}, walk[:, sl],
+            walk = (lines[:, sl], gauges[:, sl], first if j0 + c0 == 0 else None)
+            d, t = _chunk(su, gen, proc, j0 + c0, {n: v[:, sl] for n, v in z.items()}, walk,
                           sig_wl, scale, clos_max)  # fmt: skip
             a = max(0, lead - j0 - c0)  # integration steps of the chunk start here
             if a < d.shape[1]:

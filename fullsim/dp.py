@@ -25,7 +25,6 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
-from fullsim.mission.spacecraft import small_rotation
 from fullsim.structure import AttitudeSolver, StructureSolver, baselines, expected_delay
 
 if TYPE_CHECKING:  # annotations only: fullsim.batch imports this module
@@ -166,6 +165,51 @@ def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Ten
     return ref[:, 0] + mean_dev, sigma, n.to(torch.int64)
 
 
+#: Below this angle the series of _cos_sin are exact to rounding (their first dropped terms,
+#: x⁸/8! and x⁹/9!, are below 10⁻²⁵).
+_SERIES_MAX_RAD = 1e-3
+
+
+def _cos_sin(x: Tensor) -> tuple[Tensor, Tensor]:
+    """cos x and sin x, by their Taylor series when every |x| < 10⁻³ rad (the attitude's
+    arcseconds; a few multiplications instead of two transcendental passes), else exactly."""
+    if float(x.abs().max()) >= _SERIES_MAX_RAD:
+        return torch.cos(x), torch.sin(x)
+    x2 = x * x
+    cos = 1.0 + x2 * (-0.5 + x2 * (1.0 / 24.0 - x2 / 720.0))
+    sin = x * (1.0 + x2 * (-1.0 / 6.0 + x2 * (1.0 / 120.0 - x2 / 5040.0)))
+    return cos, sin
+
+
+def _bilinear(s: Tensor, angles_rad: Tensor, b: Tensor) -> Tensor:
+    """sᵀ R(a) b for every step and star, R = R_x R_y R_z of :func:`small_rotation`.
+
+    Parameters
+    ----------
+    s : Tensor[B, 1, G, 3]
+        Directions (one per star, fixed over the steps).
+    angles_rad : Tensor[B, k, 3]
+        (roll, pitch, yaw) of every step, radians.
+    b : Tensor[B, k, G, 3]
+        Baselines, metres.
+
+    Returns
+    -------
+    Tensor[B, k, G]
+        (R_xᵀ s)ᵀ R_y (R_z b), metres: three plane rotations on components instead of the
+        3 × 3 matrix (torch's batched 3 × 3 products and reductions over a last axis of 3 cost
+        ten times their arithmetic); the same value to rounding.
+    """
+    c, sn = _cos_sin(angles_rad)
+    ca, cb, cc = (c[..., i : i + 1] for i in range(3))  # [B, k, 1]
+    sa, sb, sc = (sn[..., i : i + 1] for i in range(3))
+    sx, sy, sz = s[..., 0], s[..., 1], s[..., 2]  # [B, 1, G]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]  # [B, k, G]
+    uy, uz = ca * sy + sa * sz, ca * sz - sa * sy  # R_xᵀ s
+    vx, vy = cc * bx - sc * by, sc * bx + cc * by  # R_z b
+    return sx * (cb * vx + sb * bz) + uy * vy + uz * (cb * bz - sb * vx)
+
+
 class Processing:
     """DP steps 1–4 (model §10) with their state: structure, baselines, attitude, d_expected.
 
@@ -185,6 +229,8 @@ class Processing:
         self.attitude = AttitudeSolver([_SIGMA_GUIDE_M] * 2, sigma_roll_rad, device=setup.device)
         self.gain = None
         self.first = True
+        self._map = None
+        self._block = None
 
     def step(
         self, gauge_meas_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor
@@ -225,26 +271,83 @@ class Processing:
         self.first = False
         return expected_delay(att.rotation, base[:, 0], s_cat[:, 0]), closure
 
+    def _block_matrices(self, n_iter: int) -> Tensor:
+        """The linear maps of :meth:`step_block`'s structure iterations, shared by the batch.
+
+        ``n_iter`` Gauss–Newton iterations from y = 0 on linearised gauges, y ← y + (r − y Jᵀ) Gᵀ
+        with the shared gain G and the Jacobian J, are y = r Mₙ with M₁ = Gᵀ and
+        Mₙ₊₁ = Mₙ + Gᵀ − Mₙ Jᵀ Gᵀ; the post-fit residual is r P, P = I − Mₙ Jᵀ.  J is taken at
+        the still as-built structure, which the solution stays within nanometres of: J differs
+        from the Jacobian at the solution by ~10⁻¹⁰ relative, which moves the nanometre moves
+        it maps by ~10⁻¹⁹ m.  Taken there, the maps are the same for every observation and
+        every batch (bit-identical results whatever the batch).
+
+        Returns
+        -------
+        Tensor[M, M − 3N + 6 + 9 + 1]
+            [U | Mₙ S | 0]: the post-fit residual enters only through its norm, |r P|² = r P Pᵀ rᵀ,
+            and P Pᵀ has eigenvalues 1 (M − 3N + 6 = 8 of them: P is the projector onto the
+            residual space) and ~10⁻¹⁶ (rounding), so its unit eigenvectors U give
+            |r P| = |r U|; Mₙ S are the moves of the three baselines (S: x_end − x_start of
+            each, flattened row-major as ``[3, 3]``).
+        """
+        x = self.setup.static.positions_m  # [N, 3], as built
+        jac_t = self.solver.jacobian(x).transpose(-1, -2)  # [3N, M]
+        gain_t = self.state.gain.transpose(-1, -2)  # [M, 3N]
+        lin = gain_t
+        for _ in range(n_iter - 1):
+            lin = lin + gain_t - (lin @ jac_t) @ gain_t
+        n_gauge, n_coord = gain_t.shape
+        post = torch.eye(n_gauge, dtype=x.dtype, device=x.device) - lin @ jac_t
+        val, vec = torch.linalg.eigh(post @ post.T)
+        n_resid = n_gauge - int(self.solver.n_unknowns)
+        resid = vec[:, n_gauge - n_resid :] * torch.sqrt(val[n_gauge - n_resid :])
+        # Baseline selector: B = x_end − x_start with the positions flattened as [N·3].
+        sel = torch.zeros(n_coord // 3, 3, 3, 3, dtype=x.dtype, device=x.device)
+        idx = torch.as_tensor(self.setup.geometry.baseline_array, device=x.device)
+        ar = torch.arange(3, device=x.device)
+        for i in range(idx.shape[0]):
+            sel[idx[i, 1], ar, i, ar] += 1.0
+            sel[idx[i, 0], ar, i, ar] -= 1.0
+        # A zero column makes the width even (18): torch's CPU batched products round odd-by-odd
+        # edge blocks differently with the batch size, even widths give the same bits.
+        pad = torch.zeros(n_gauge, 1, dtype=x.dtype, device=x.device)
+        proj = torch.cat([resid, lin @ sel.reshape(n_coord, 9), pad], dim=-1)
+        return proj.contiguous()
+
+    def gauge_map(self, n_iter: int = 2) -> Tensor:
+        """The linear map of measured gauges that :meth:`step_block` takes, ``[M, 18]``.
+
+        ``n_iter`` is the number of Gauss–Newton iterations each step of a block stands for
+        (:meth:`_block_matrices`); the map is the same for every observation of the batch.
+        """
+        if self._map is None or self._map[0] != n_iter:
+            self._map = (n_iter, self._block_matrices(n_iter))
+            self._block = None
+        return self._map[1]
+
     def step_block(
-        self, gauge_meas_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor, n_iter: int = 2
+        self, gauge_mapped_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor
     ) -> tuple[Tensor, Tensor]:
         """DP steps 1–4 for k steps at once (the surrogate, whose steps have no feedback).
 
-        Every step of the block is solved by ``n_iter`` Gauss–Newton iterations from the state
-        the block starts at (the last step before it), with the structure gain and the frozen
-        attitude gain of :meth:`step`.  Those iterations contract by ~10⁻⁴ (structure: the
-        design gain against the as-built Jacobian) and ~10⁻⁵ (attitude) while a block moves the
-        solution by nanometres and microradians, so two leave nothing above 10⁻¹⁵ m; the
+        Every step is solved by the iterations of :meth:`gauge_map` from the solution x_ref of
+        the observation's first step, with the structure gain and the frozen attitude gain of
+        :meth:`step`, on gauge lengths linearised about x_ref: ℓ(x_ref + y) = ℓ(x_ref) + J y,
+        with an error |y⊥|²/2ℓ ~ 10⁻¹⁸ m for the nanometre vibration and walks of an
+        observation.  The structure iterations contract by ~10⁻⁴ (the design gain against the
+        as-built Jacobian) and the attitude ones by ~10⁻⁵, so two leave ~10⁻¹⁶ m; the
         one-iteration tracking of :meth:`step` lags the exact solution by ~10⁻¹³ m.  The first
-        step of an observation must go through :meth:`step` (it converges from the design).
+        step of an observation must go through :meth:`step`.
 
         Parameters
         ----------
-        gauge_meas_m : Tensor[B, k, 38]
+        gauge_mapped_m : Tensor[B, k, 18]
+            Measured gauge lengths minus those of the still as-built structure, mapped by
+            :meth:`gauge_map` (m): the map is linear, so the caller applies it to each part of
+            the measurement (vibration, white errors, walks).
         guide_meas_m : Tensor[B, k, 2]
         roll_meas_rad : Tensor[B, k]
-        n_iter : int
-            Iterations per step from the block's starting state.
 
         Returns
         -------
@@ -252,33 +355,34 @@ class Processing:
         """
         if self.first:
             raise RuntimeError("the first step of an observation goes through step()")
-        gain_t = self.state.gain.transpose(-1, -2)
-        if gain_t.dim() != 2:
-            raise ValueError("step_block needs the shared structure gain (no relinearize)")
-        k = gauge_meas_m.shape[1]
-        # The gauge lengths about the block's start x₀, linearised: ℓ(x₀ + y) = ℓ(x₀) + J₀ y with
-        # an error |y⊥|²/2ℓ ~ 1e-18 m for the nanometre moves of a block (and one batched matmul
-        # per iteration instead of a norm of every gauge at every step).
-        x0 = self.state.positions_m
-        jac_t = self.solver.jacobian(x0).transpose(-1, -2)  # [B, 3N, M]
-        r = gauge_meas_m - self.solver.lengths(x0)[:, None]  # [B, k, M]
-        y = torch.zeros(*r.shape[:2], gain_t.shape[-1], dtype=r.dtype, device=r.device)
-        for _ in range(n_iter):
-            y = y + (r - y @ jac_t) @ gain_t
-        post = r - y @ jac_t
-        closure = torch.sqrt(torch.mean(post * post, dim=-1))
-        x = x0[:, None] + y.view(*y.shape[:2], *x0.shape[1:])
-        self.state = self.state._replace(positions_m=x[:, -1], lengths_m=None)
-        base = baselines(x, self.setup.geometry)  # [B, k, 3, 3]
-        s_cat = self.setup.s_cat_body
-        s_guide = s_cat[:, None, 1:]  # [B, 1, 2, 3]
+        if self._map is None:
+            raise RuntimeError("step_block takes gauges mapped by gauge_map()")
+        proj = self._map[1]
+        if self._block is None:
+            # The linearisation point: the first step's solution (it converged from the design).
+            # Taken relative to the still structure's lengths (nanometres), so the products keep
+            # their precision: the gauges come mapped the same way.
+            x_ref = self.state.positions_m
+            rel = self.solver.lengths(x_ref) - self.setup.static.gauge0_m
+            offset = rel[:, None] @ proj.expand(x_ref.shape[0], -1, -1)
+            self._block = (offset, baselines(x_ref, self.setup.geometry)[:, None])
+        offset, base_ref = self._block
+        n_iter, k = self._map[0], gauge_mapped_m.shape[1]
+        out = gauge_mapped_m - offset  # [B, k, 18]: residuals about x_ref, mapped
+        n_resid = proj.shape[-1] - 10
+        post = out[..., :n_resid]
+        closure = torch.sqrt(torch.sum(post * post, dim=-1) / proj.shape[0])
+        base = base_ref + out[..., n_resid : n_resid + 9].unflatten(-1, (3, 3))  # [B, k, 3, 3]
+        # Attitude: n_iter iterations of the frozen gain on the exact rotation.
+        s_cat = self.setup.s_cat_body[:, None]  # [B, 1, 3, 3]
         a = self.angles[:, None].expand(-1, k, -1)
-        k_guide, k_roll = self.gain.guide[:, None], self.gain.roll[:, None]
+        k_guide, k_roll = self.gain.guide[:, None], self.gain.roll[:, None]  # [B,1,3,G], [B,1,3]
         for _ in range(n_iter):
-            model = ((s_guide @ small_rotation(a)) * base[:, :, 1:]).sum(-1)  # [B, k, 2]
-            step = (k_guide @ (guide_meas_m - model)[..., None])[..., 0]
-            a = a + (step + k_roll * (roll_meas_rad - a[..., 0])[..., None])
+            res = guide_meas_m - _bilinear(s_cat[:, :, 1:], a, base[:, :, 1:])
+            step = k_roll * (roll_meas_rad - a[..., 0])[..., None]
+            for g in range(res.shape[-1]):
+                step = step + k_guide[..., g] * res[..., g : g + 1]
+            a = a + step
         self.angles = a[:, -1]
-        rot = small_rotation(a)
-        d_exp = ((rot @ base[:, :, 0, :, None])[..., 0] * s_cat[:, None, 0]).sum(-1)
+        d_exp = _bilinear(s_cat[:, :, :1], a, base[:, :, :1])[..., 0]
         return d_exp, closure

@@ -31,7 +31,7 @@ __all__ = [
     "GenStatic",
     "GenOut",
     "gen_step",
-    "gen_block",
+    "BlockGen",
     "vibration_mean_factor",
     "vibration_interval_factor",
     "rotate_rows_small",
@@ -208,37 +208,146 @@ def gen_step(static: GenStatic, step: int, geometry: Geometry = SIM_CLASSIC) -> 
     return GenOut(delay, gauges, ang[..., 0].mean(dim=1))
 
 
-def gen_block(static: GenStatic, j0: int, k: int, geometry: Geometry = SIM_CLASSIC) -> GenOut:
-    """Truth of the steps ``j0 … j0 + k − 1`` at once, for one sub-step per step (the surrogate).
+class BlockGen:
+    """GEN for the surrogate: the truth of any run of steps at once, one sub-step per step.
 
-    The same quantities as :func:`gen_step` with a time axis: ``delay_m [B, k, 4]``,
-    ``gauge_m [B, k, 38]``, ``roll_rad [B, k]`` (with one sub-step the step centre is the only
+    The same quantities as :func:`gen_step` with a time axis (``delay_m [B, k, 4]``,
+    ``gauge_m [B, k, 38]``, ``roll_rad [B, k]``; with one sub-step the step centre is the only
     sample, so the sub-step and the step-mean vibration are taken at the same time).
+
+    Parameters
+    ----------
+    static : GenStatic
+        The batch's static truth (``n_sub`` must be 1).
+    n_steps : int
+        Steps of the simulated span.
+    geometry : Geometry
+
+    Notes
+    -----
+    The vibration sin(ω t + φ) at t = t₀ + (j + ½) τ is evaluated by the addition theorem as
+    sin θ cos ψⱼ + cos θ sin ψⱼ with θ = ω t₀ + φ per observation and ψⱼ = ω (j + ½) τ shared by
+    the batch, both tabulated here once: no transcendental call per step and observation (the
+    arguments reach 10⁵ rad, where a vectorised sine falls back to its slow range reduction).
+    The two forms differ by the rounding of the arguments, ~10⁻¹¹ rad at 10⁵ rad, i.e.
+    ~10⁻²⁰ m on the nanometre vibration.
     """
-    if static.n_sub != 1:
-        raise ValueError(f"gen_block needs one sub-step per step, got n_sub = {static.n_sub}")
-    dev = static.t0_tile_s.device
-    steps = torch.arange(j0, j0 + k, dtype=torch.float64, device=dev)
-    t = static.t0_tile_s[:, None] + (steps + 0.5) * static.step_s  # [B, k]
-    ang = rocking_angles(t, static.rock_amplitude_rad, static.rock_slot_s)  # [B, k, 3]
-    s_true = rotate_rows_small(static.s_body[:, None], ang[:, :, None, :])  # [B, k, 4, 3]
-    b_idx = torch.as_tensor(geometry.baseline_array, device=dev)
-    pos0 = static.positions_m
-    base0 = pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]]
-    if static.vib_amplitude_m > 0.0:
+
+    def __init__(self, static: GenStatic, n_steps: int, geometry: Geometry = SIM_CLASSIC):
+        if static.n_sub != 1:
+            raise ValueError(f"BlockGen needs one sub-step per step, got n_sub = {static.n_sub}")
+        self.static = static
+        dev = static.t0_tile_s.device
+        b_idx = torch.as_tensor(geometry.baseline_array, device=dev)
+        pos0 = static.positions_m
+        self.base0 = pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]]  # [3, 3]
+        self.vibrating = static.vib_amplitude_m > 0.0
+        self.star_baseline = torch.tensor([0, 1, 2, 0], device=dev)
+        if not self.vibrating:
+            return
         w = (2.0 * math.pi) * static.vib_freq_hz  # [N, 3]
-        ends = b_idx.reshape(-1)
-        tt = t[:, :, None, None]
-        arg = tt * w[ends] + static.vib_phase_rad[:, None, ends]  # [B, k, 6, 3]
-        vib = (static.vib_amplitude_m * static.vib_sub_factor[ends]) * torch.sin(arg)
-        base = base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
-        disp = (static.vib_amplitude_m * static.vib_mean_factor) * torch.sin(
-            tt * w + static.vib_phase_rad[:, None]
-        )  # [B, k, N, 3]
-        gauges = static.gauge0_m + disp.flatten(-2) @ static.gauge_jac_t
-    else:
-        base = base0.expand(t.shape[0], k, -1, -1)
-        gauges = static.gauge0_m.expand(t.shape[0], k, -1)
-    base4 = torch.cat([base, base[:, :, :1]], dim=2)
-    delay = (base4 * s_true).sum(-1)  # [B, k, 4]
-    return GenOut(delay, gauges, ang[..., 0])
+        psi = ((torch.arange(n_steps, dtype=torch.float64, device=dev) + 0.5) * static.step_s)[
+            :, None, None
+        ] * w  # [n, N, 3]
+        self.cos_psi, self.sin_psi = torch.cos(psi).flatten(-2), torch.sin(psi).flatten(-2)
+        theta = static.t0_tile_s[:, None, None] * w + static.vib_phase_rad  # [B, N, 3]
+        amp = static.vib_amplitude_m * static.vib_mean_factor
+        self.gauge_s = (amp * torch.sin(theta)).flatten(-2)  # [B, 3N]
+        self.gauge_c = (amp * torch.cos(theta)).flatten(-2)
+        # Sub-step vibration of the baseline end points only: [start, end] per interferometer.
+        self.psi = torch.cat([self.cos_psi, self.sin_psi], dim=-1)  # [n, 2·3N]
+        self._mapped = None
+        self.ends = b_idx.reshape(-1)
+        amp_sub = static.vib_amplitude_m * static.vib_sub_factor[self.ends]  # [6, 3]
+        self.end_s = amp_sub * torch.sin(theta[:, self.ends])  # [B, 6, 3]
+        self.end_c = amp_sub * torch.cos(theta[:, self.ends])
+        self.end_cos_psi = torch.cos(psi[:, self.ends]).contiguous()  # [n, 6, 3]
+        self.end_sin_psi = torch.sin(psi[:, self.ends]).contiguous()
+
+    def _mapped_table(self, gauge_map: Tensor) -> Tensor:
+        """``[B, 2·3N, P]``: the mapped vibration of the lengths, (ℓ − ℓ_still) @ gauge_map, is
+        [cos ψⱼ | sin ψⱼ] @ table, with table = [A sin θ ⊙ J; A cos θ ⊙ J] @ gauge_map per
+        observation (J the gauges' Jacobian at the still structure)."""
+        if self._mapped is None or self._mapped[0] is not gauge_map:
+            st = self.static
+            jm = st.gauge_jac_t @ gauge_map  # [3N, P]
+            table = torch.cat(
+                [self.gauge_s[:, :, None] * jm, self.gauge_c[:, :, None] * jm], dim=1
+            )  # [B, 2·3N, P]
+            self._mapped = (gauge_map, table)
+        return self._mapped[1]
+
+    def _gauges(self, j0: int, k: int, gauge_map: Tensor | None) -> Tensor:
+        """Gauge lengths ``[B, k, M]`` of the vibrating structure, or (ℓ − ℓ_still) @ gauge_map
+        ``[B, k, P]``."""
+        B = self.gauge_s.shape[0]
+        if gauge_map is not None:
+            # One product per observation (bmm), so no row depends on the batch size (one
+            # GEMM over the whole batch would round its edge blocks differently).
+            return self.psi[j0 : j0 + k].expand(B, -1, -1) @ self._mapped_table(gauge_map)
+        cp, sp = self.cos_psi[j0 : j0 + k], self.sin_psi[j0 : j0 + k]  # [k, 3N]
+        disp = self.gauge_s[:, None] * cp + self.gauge_c[:, None] * sp  # [B, k, 3N]
+        gauges = torch.addmm(self.static.gauge0_m, disp.flatten(0, 1), self.static.gauge_jac_t)
+        return gauges.view(B, k, -1)
+
+    def __call__(self, j0: int, k: int, gauge_map: Tensor | None = None) -> GenOut:
+        """Truth of the steps ``j0 … j0 + k − 1``.
+
+        With ``gauge_map [M, P]`` the gauge lengths are returned relative to the still
+        structure's and mapped, ``gauge_m [B, k, P]`` = (ℓ − ℓ_still) @ gauge_map: the map is
+        applied to the tabulated sinusoids once per batch (:meth:`_mapped_table`), so a step
+        costs one product of 2·3N numbers per output.
+        """
+        st = self.static
+        dev = st.t0_tile_s.device
+        steps = torch.arange(j0, j0 + k, dtype=torch.float64, device=dev)
+        t = st.t0_tile_s[:, None] + (steps + 0.5) * st.step_s  # [B, k]
+        ang = rocking_angles(t, st.rock_amplitude_rad, st.rock_slot_s)  # [B, k, 3]
+        B = t.shape[0]
+        if not self.vibrating:
+            base = self.base0.expand(B, k, -1, -1)
+            if gauge_map is None:
+                gauges = st.gauge0_m.expand(B, k, -1)
+            else:
+                gauges = st.gauge0_m.new_zeros(B, k, gauge_map.shape[-1])
+        else:
+            vib = (
+                self.end_s[:, None] * self.end_cos_psi[j0 : j0 + k]
+                + self.end_c[:, None] * self.end_sin_psi[j0 : j0 + k]
+            )  # [B, k, 6, 3]
+            base = self.base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
+            gauges = self._gauges(j0, k, gauge_map)
+        # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
+        base4 = base.index_select(2, self.star_baseline)
+        return GenOut(rotated_dots(st.s_body, ang, base4), gauges, ang[..., 0])
+
+
+def rotated_dots(v: Tensor, theta: Tensor, b: Tensor) -> Tensor:
+    """(Rᵀ v)·b of :func:`rotate_rows_small` for every step, written out by components.
+
+    Parameters
+    ----------
+    v : Tensor[B, G, 3]
+        Directions, fixed over the steps.
+    theta : Tensor[B, k, 3]
+        Rotation vectors of every step, radians (|θ| ≲ 10⁻⁴).
+    b : Tensor[B, k, G, 3]
+        Baselines, metres.
+
+    Returns
+    -------
+    Tensor[B, k, G]
+        v·b (1 − θ²/2) − θ·(v × b) (1 − θ²/6) + (θ·b)(θ·v)(1/2 − θ²/24), metres: the series of
+        :func:`rotate_rows_small` dotted with b ((θ × v)·b = θ·(v × b)), on ``[B, k, G]``
+        component tensors instead of ``[..., 3]`` vectors (torch's reductions over a last axis
+        of 3 cost ten times their arithmetic); the same value to rounding.
+    """
+    vx, vy, vz = (v[:, None, :, i] for i in range(3))  # [B, 1, G]
+    tx, ty, tz = (theta[..., i : i + 1] for i in range(3))  # [B, k, 1]
+    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]  # [B, k, G]
+    t2 = tx * tx + ty * ty + tz * tz
+    vb = vx * bx + vy * by + vz * bz
+    triple = tx * (vy * bz - vz * by) + ty * (vz * bx - vx * bz) + tz * (vx * by - vy * bx)
+    tb = tx * bx + ty * by + tz * bz
+    tv = tx * vx + ty * vy + tz * vz
+    return vb * (1.0 - 0.5 * t2) - triple * (1.0 - t2 / 6.0) + tb * (tv * (0.5 - t2 / 24.0))

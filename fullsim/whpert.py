@@ -46,6 +46,9 @@ __all__ = [
     "WALK_KNOT_MS",
     "WalkBridge",
     "metrology",
+    "gauge_metrology",
+    "line_metrology",
+    "gauge_errors_mapped",
     "ObsNoise",
     "delay_line_zero_points_m",
     "walk_anchors",
@@ -320,6 +323,8 @@ def metrology(
 ) -> tuple[Tensor, Tensor, Tensor]:
     """WHPERT's metrology errors (model §8): measured gauges, delay-line lengths and roll.
 
+    :func:`gauge_metrology` and :func:`line_metrology` together.
+
     Parameters
     ----------
     setup : fullsim.batch.BatchSetup
@@ -344,14 +349,68 @@ def metrology(
         Measured values; the delay-line ones include the fixed zero points and, for the
         science line, the field-dependent calibration error.
     """
+    gauge = gauge_metrology(setup, gauge_true_m, walk_m[..., :N_GAUGE], z_gauge, white_scale)
+    line, roll = line_metrology(
+        setup, line_m, roll_true_rad, walk_m[..., N_GAUGE:], z_line, z_roll, white_scale
+    )
+    return gauge, line, roll
+
+
+def gauge_metrology(
+    setup: BatchSetup, gauge_true_m: Tensor, walk_m: Tensor, z_gauge: Tensor, white_scale: float
+) -> Tensor:
+    """Measured gauge lengths ``[B, (k,) 38]`` (m): truth + white error + walk ``walk_m``
+    (the 38 gauge channels), with the white error σ_gauge · white_scale · z."""
+    return gauge_true_m + (setup.cfg.errors.gauge_white_m * white_scale) * z_gauge + walk_m
+
+
+def line_metrology(
+    setup: BatchSetup,
+    line_m: Tensor,
+    roll_true_rad: Tensor,
+    walk_m: Tensor,
+    z_line: Tensor,
+    z_roll: Tensor,
+    white_scale: float,
+) -> tuple[Tensor, Tensor]:
+    """Measured delay lines ``[B, (k,) 3]`` (m) and roll ``[B, (k)]`` (rad) of
+    :func:`metrology`; ``walk_m`` holds the three delay-line walk channels."""
     e = setup.cfg.errors
-    gauge = gauge_true_m + (e.gauge_white_m * white_scale) * z_gauge + walk_m[..., :N_GAUGE]
     white = (e.delay_line_white_m * white_scale) * z_line
     # A time axis ([B, k, ...], the surrogate's blocks) broadcasts the per-observation offsets.
     offset = setup.line_offset if line_m.dim() == 2 else setup.line_offset[:, None]
-    line = line_m + offset + white + walk_m[..., N_GAUGE:]
+    line = line_m + offset + white + walk_m
     roll_sigma = setup.sig_roll * white_scale if e.roll else 0.0
-    return gauge, line, roll_true_rad + roll_sigma * z_roll
+    return line, roll_true_rad + roll_sigma * z_roll
+
+
+def gauge_errors_mapped(
+    setup: BatchSetup, gauge_map: Tensor, walk_mapped_m: Tensor, z_gauge: Tensor, white_scale: float
+) -> Tensor:
+    """The gauge part of :func:`metrology`'s errors (white and walk) under a linear map.
+
+    Parameters
+    ----------
+    setup : fullsim.batch.BatchSetup
+    gauge_map : Tensor[38, P]
+        The map (:meth:`fullsim.dp.Processing.gauge_map`).
+    walk_mapped_m : Tensor[B, k, P]
+        The gauge walks of the steps, already mapped (a walk is linear between its knots, so
+        it is mapped once per knot), m.
+    z_gauge : Tensor[B, k, 38]
+        Standard normals.
+    white_scale : float
+        As in :func:`metrology`.
+
+    Returns
+    -------
+    Tensor[B, k, P]
+        (σ_gauge · white_scale · z) @ gauge_map + walk_mapped_m, m; one batched product per
+        observation, so no row depends on the batch size.
+    """
+    sigma = setup.cfg.errors.gauge_white_m * white_scale
+    mapped = (sigma * gauge_map).expand(z_gauge.shape[0], -1, -1)
+    return torch.baddbmm(walk_mapped_m, z_gauge, mapped)
 
 
 def field_error_m(field_error, offset_az: np.ndarray, offset_el: np.ndarray) -> np.ndarray:

@@ -3,8 +3,9 @@
 Reference: the configuration's σ (errors.gauge_white_m, errors.delay_line_white_m,
 spacecraft.roll_sigma_arcsec) divided by √τ.  Checked (1) on :func:`fullsim.whpert.metrology`
 itself with independent standard normals, and (2) on the real surrogate loop: the metrology
-of :func:`fastsim.run.simulate_batch_fast` is wrapped so that every call's measured minus
-true values (less the walks and fixed offsets) are recorded, with the surrogate's own normals.
+functions :func:`fastsim.run.simulate_batch_fast` calls are wrapped so that every call's
+measured minus true values (less the walks and fixed offsets) are recorded, with the
+surrogate's own normals.
 
 Tolerance: the sample standard deviation of n normals (known zero mean) has relative standard
 error 1/√(2n); each check allows 5 of those (two-sided false alarm 6e-7 per check).  The
@@ -113,27 +114,47 @@ def test_metrology_walks_and_fixed_errors_not_scaled(batch):
 def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integration_s, n_steps):
     """simulate_batch_fast at τ: every step's metrology gets white_scale = 1/√τ and the white
     errors it produces from the surrogate's own normals have sd σ/√τ (12 rows × 105 or 41
-    steps: gauges ±1.6 % / ±2.6 %, delay lines ±5.8 % / ±9.2 %, roll ±10 % / ±16 %)."""
+    steps: gauges ±1.6 % / ±2.6 %, delay lines ±5.8 % / ±9.2 %, roll ±10 % / ±16 %).
+
+    The surrogate measures its gauges in two ways: the first step of an observation explicitly
+    (:func:`fullsim.whpert.gauge_metrology`), the later ones mapped by DP's linear map
+    (:func:`fullsim.whpert.gauge_errors_mapped`); the wrapper of the latter recovers the
+    explicit white errors by calling it with the identity map and no walk."""
     cfg, rt, ra, gm = batch
     cfg = cfg.with_overrides(fastsim={"step_ms": tau}, schedule={"integration_s": integration_s})
-    real = fastsim.run.metrology
-    seen = {"scale": [], "gauge": [], "line": [], "roll": []}
+    seen = {"scale_gauge": [], "scale_line": [], "gauge": [], "line": [], "roll": []}
+    real_g, real_m, real_l = (
+        fastsim.run.gauge_metrology, fastsim.run.gauge_errors_mapped, fastsim.run.line_metrology
+    )  # fmt: skip
 
-    def spy(setup, gauge_true, line_m, roll_true, walk_m, z_gauge, z_line, z_roll, **kw):
-        g, ln, r = real(setup, gauge_true, line_m, roll_true, walk_m, z_gauge, z_line, z_roll,
-                        **kw)  # fmt: skip
+    def spy_gauge(setup, gauge_true, walk_m, z_gauge, white_scale):
+        g = real_g(setup, gauge_true, walk_m, z_gauge, white_scale=white_scale)
+        seen["scale_gauge"].append(white_scale)
+        seen["gauge"].append((g - gauge_true - walk_m).numpy())
+        return g
+
+    def spy_mapped(setup, gauge_map, walk_mapped, z_gauge, white_scale):
+        eye = torch.eye(N_GAUGE, dtype=torch.float64)
+        white = real_m(setup, eye, torch.zeros_like(z_gauge), z_gauge, white_scale=white_scale)
+        seen["scale_gauge"] += [white_scale] * z_gauge.shape[1]
+        seen["gauge"] += list(white.numpy().swapaxes(0, 1))
+        return real_m(setup, gauge_map, walk_mapped, z_gauge, white_scale=white_scale)
+
+    def spy_line(setup, line_m, roll_true, walk_m, z_line, z_roll, white_scale):
+        ln, r = real_l(setup, line_m, roll_true, walk_m, z_line, z_roll, white_scale=white_scale)
         # The surrogate calls it for chunks of steps: [B, k, ...], time on axis 1.
-        k = gauge_true.shape[1]
-        seen["scale"] += [kw.get("white_scale", 1.0)] * k
-        seen["gauge"] += list((g - gauge_true - walk_m[..., :N_GAUGE]).numpy().swapaxes(0, 1))
-        off = setup.line_offset[:, None] + walk_m[..., N_GAUGE:]
-        seen["line"] += list((ln - line_m - off).numpy().swapaxes(0, 1))
+        seen["scale_line"] += [white_scale] * line_m.shape[1]
+        err = ln - line_m - setup.line_offset[:, None] - walk_m
+        seen["line"] += list(err.numpy().swapaxes(0, 1))
         seen["roll"] += list((r - roll_true).numpy().swapaxes(0, 1))
-        return g, ln, r
+        return ln, r
 
-    monkeypatch.setattr(fastsim.run, "metrology", spy)
+    monkeypatch.setattr(fastsim.run, "gauge_metrology", spy_gauge)
+    monkeypatch.setattr(fastsim.run, "gauge_errors_mapped", spy_mapped)
+    monkeypatch.setattr(fastsim.run, "line_metrology", spy_line)
     res = simulate_batch_fast(cfg, SEED, rt, ra, gm, law=WhiteLightLaw(0.0, 5.0, 0.5))
-    assert len(seen["scale"]) == n_steps == res.obs_ms // N_ROWS
-    np.testing.assert_allclose(seen["scale"], 1.0 / math.sqrt(tau), rtol=1e-15)
+    for key in ("scale_gauge", "scale_line"):
+        assert len(seen[key]) == n_steps == res.obs_ms // N_ROWS, key
+        np.testing.assert_allclose(seen[key], 1.0 / math.sqrt(tau), rtol=1e-15)
     for name, sd in _sigmas(cfg).items():
         _check_sd(np.stack(seen[name]), sd / math.sqrt(tau), (name, tau))
