@@ -18,6 +18,11 @@ Usage (from the repository root)::
     .venv/bin/python benchmarks/bench_gridfit.py --config configs/nominal.toml --out /tmp/bench
     .venv/bin/python benchmarks/bench_gridfit.py --config configs/test.toml --out /tmp/bench_t
 
+``--schedule DIR`` reuses a schedule directory written before (by ``simsim schedule`` or an
+earlier run of this script, ``OUT/schedule``) instead of building one, so that runs of two
+versions of the code can share it; ``--skip-lsmr`` leaves out step 3 (many minutes at the
+nominal scale), for timing the grid fit alone.
+
 The machine is shared: run one nominal-scale benchmark at a time.
 """
 
@@ -57,6 +62,8 @@ def _child(mode: str, args: argparse.Namespace) -> dict:
         str(args.out),
         "--seed",
         str(args.seed),
+        "--schedule",
+        str(args.schedule),
     ]
     if args.blas_threads is not None:
         cmd += ["--blas-threads", str(args.blas_threads)]
@@ -66,12 +73,12 @@ def _child(mode: str, args: argparse.Namespace) -> dict:
     return json.loads((Path(args.out) / f"{mode}.json").read_text())
 
 
-def _load(out: Path, seed: int):
+def _load(out: Path, seed: int, schedule_dir: Path):
     from fullsim.mission.io import read_parquet
     from fullsim.mission.schedule import read_schedule
     from gridfit.synthetic import synthetic_delays
 
-    sched = read_schedule(out / "schedule")
+    sched = read_schedule(schedule_dir)
     t_ref = float(sched["meta"]["t_ref_s"])
     path = out / "delays.parquet"
     if path.is_file():
@@ -88,10 +95,11 @@ def run_gridfit_child(args) -> dict:
 
     summary = run_gridfit(
         Path(args.out) / "gridfit_out",
-        Path(args.out) / "schedule",
+        Path(args.schedule),
         synthetic_sigma_nm=SIGMA_NM,
         seed=args.seed,
         progress=False,
+        force=True,
     )
     keep = [
         "n_observations", "n_stars", "n_tiles", "iterations", "update_history_uas",
@@ -110,7 +118,7 @@ def direct_child(args) -> dict:
     from fullsim.mission.sky import catalog_params
     from gridfit.solver import solve
 
-    sched, t_ref, delays = _load(Path(args.out), args.seed)
+    sched, t_ref, delays = _load(Path(args.out), args.seed, Path(args.schedule))
     write_parquet(delays, Path(args.out) / "delays.parquet", {"stage": "bench"})
     t0 = time.perf_counter()
     sol = solve(
@@ -170,7 +178,7 @@ def lsmr_child(args) -> dict:
     from fullsim.mission.sky import UAS_RAD
     from gridfit._threads import blas_threads
 
-    sched, t_ref, delays = _load(Path(args.out), args.seed)
+    sched, t_ref, delays = _load(Path(args.out), args.seed, Path(args.schedule))
     ref = np.load(Path(args.out) / "direct.npz")
     t0 = time.perf_counter()
     J, r, G, star_ids = linear_system(delays, sched["catalog_apriori"], sched["obs_apriori"], t_ref)
@@ -263,6 +271,8 @@ def main() -> None:
     ap.add_argument("--blas-threads", type=int, default=1)
     ap.add_argument("--lsmr-ladder", default="500,1000,2000,4000,8000,16000,32000")
     ap.add_argument("--lsmr-budget-s", type=float, default=900.0)
+    ap.add_argument("--schedule", default=None, help="reuse this schedule directory")
+    ap.add_argument("--skip-lsmr", action="store_true", help="time the grid fit only")
     ap.add_argument("--child", default=None, help=argparse.SUPPRESS)
     args = ap.parse_args()
     args.lsmr_ladder = [int(k) for k in str(args.lsmr_ladder).split(",")]
@@ -280,14 +290,18 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     info = {"machine": machine(), "config": args.config, "seed": args.seed,
             "sigma_nm": SIGMA_NM, "blas_threads": args.blas_threads}  # fmt: skip
-    cfg = load_config(args.config)
-    t0 = time.perf_counter()
-    sched = make_schedule(cfg, cfg.run.seed)
-    write_schedule(sched, cfg, out / "schedule", cfg.run.seed)
-    write_text_atomic(out / "schedule" / "config.toml", dump_config(cfg))
-    info["schedule_s"] = time.perf_counter() - t0
-    print(f"schedule: {len(sched.obs_true)} observations ({info['schedule_s']:.1f} s)", flush=True)
-    del sched
+    if args.schedule is None:
+        args.schedule = str(out / "schedule")
+        cfg = load_config(args.config)
+        t0 = time.perf_counter()
+        sched = make_schedule(cfg, cfg.run.seed)
+        write_schedule(sched, cfg, out / "schedule", cfg.run.seed)
+        write_text_atomic(out / "schedule" / "config.toml", dump_config(cfg))
+        info["schedule_s"] = time.perf_counter() - t0
+        n_obs = len(sched.obs_true)
+        print(f"schedule: {n_obs} observations ({info['schedule_s']:.1f} s)", flush=True)
+        del sched
+    info["schedule"] = args.schedule
     info["gridfit"] = _child("gridfit", args)
     g = info["gridfit"]
     print(
@@ -297,6 +311,11 @@ def main() -> None:
     )
     info["direct"] = _child("direct", args)
     print(f"direct one step: {info['direct']['wall_s']:.1f} s", flush=True)
+    if args.skip_lsmr:
+        (out / "bench_gridfit.json").write_text(json.dumps(info, indent=2))
+        print(json.dumps({"timings": g["timings"], "peak_rss_mb": g["peak_rss_mb"]}, indent=2))
+        print(f"results in {out / 'bench_gridfit.json'}")
+        return
     info["lsmr"] = _child("lsmr", args)
     lm = info["lsmr"]
     if lm["reached"]:

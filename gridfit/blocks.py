@@ -18,7 +18,8 @@ from dataclasses import dataclass
 
 import numpy as np
 from scipy.linalg import cholesky, solve_triangular
-from scipy.linalg.lapack import dtrtri
+from scipy.linalg.blas import dtrmm
+from scipy.linalg.lapack import dlauum, dtrtri
 
 __all__ = ["BlockTridiagonalCholesky", "NotPositiveDefiniteError"]
 
@@ -96,8 +97,7 @@ class BlockTridiagonalCholesky:
             Ld.append(Lkk)
             if k < K - 1:
                 # L_{k+1,k} = N_{k+1,k} L_kkᵀ⁻¹, i.e. solve L_kk X = N_{k+1,k}ᵀ.
-                Nsub = sub[k]
-                X = solve_triangular(Lkk, Nsub.T, lower=True, check_finite=False)
+                X = solve_triangular(Lkk, sub[k].T, lower=True, check_finite=False)
                 Ls.append(np.ascontiguousarray(X.T))
         return cls(sizes, offsets, Ld, Ls)
 
@@ -173,13 +173,17 @@ class BlockTridiagonalCholesky:
         Zd: list = [None] * K
         Zs: list = [None] * max(K - 1, 0)
         for k in range(K - 1, -1, -1):
+            # LAPACK on the triangles: L⁻¹ by dtrtri, L⁻ᵀL⁻¹ by dlauum (b³/3 each) and
+            # W = L_{k+1,k} L⁻¹ by dtrmm (b³), where dense products would cost 2b³ each.
             Linv, info = dtrtri(self.diag[k], lower=1)
             if info != 0:
                 raise NotPositiveDefiniteError(f"singular diagonal block {k}", int(self.offsets[k]))
             Linv = np.tril(Linv)
-            Zkk = Linv.T @ Linv
+            Zkk, info = dlauum(Linv, lower=1)  # lower triangle of L⁻ᵀ L⁻¹
+            Zkk = np.tril(Zkk)
+            Zkk += np.tril(Zkk, -1).T
             if k < K - 1:
-                W = self.sub[k] @ Linv
+                W = dtrmm(1.0, Linv, self.sub[k], side=1, lower=1)
                 ZW = Zd[k + 1] @ W
                 Zs[k] = -ZW
                 Zkk += W.T @ ZW

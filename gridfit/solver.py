@@ -29,9 +29,17 @@ Method:
    formal error, ~0.01 µas, and can never go below 1e-3 µas, while its effect on every delay
    (all the stars ever see) is at the floor.  The raw tile-angle and offset updates are
    reported in ``extra["update_breakdown_uas"]``.
+   Only the first step factorises; later steps are chord steps: the right-hand side (the
+   exact gradient of the current state) is new, the factorised matrix is reused, so the
+   fixed point is that of Newton's iteration.  After the 0.1″ first step the Jacobian
+   changes by ~1e-6 relative, so a chord step contracts as well as a Newton step does; a
+   chord step that shrinks the update by less than :data:`CHORD_CONTRACTION` makes the next
+   step factorise again (``extra["steps"]`` lists which were which).
 6. Formal errors: the diagonal of the constrained covariance (the inverse of the bordered
    normal matrix), from the selected inverse of the blocks plus the low-rank border terms;
-   tile errors include their correlation with the stars of the tile.
+   tile errors include their correlation with the stars of the tile.  A converged solution
+   factorises once more at its final state and final weights for them (that step, below the
+   tolerance, is not applied); one stopped at ``max_iterations`` uses its last factorisation.
 
 Choices where model §13 leaves room: see :mod:`gridfit.model` for the parameterisation.  The
 no-net-rotation/spin conditions are Σ_i M_iᵀ Δ_i = 0 over the observed stars with uniform
@@ -70,6 +78,9 @@ __all__ = ["GridSolution", "GridFitError", "solve", "gauge_modes", "BASELINE_OPT
 
 BASELINE_OPTIONS = ("fixed", "global", "per_tile")
 STAR_COLUMNS = ("lon", "lat", "pm_lon", "pm_lat", "plx")
+#: A chord step (the last factorisation reused) must shrink the largest update at least this much,
+#: else the next step factorises again.
+CHORD_CONTRACTION = 0.1
 GAUGE_TEXT = (
     "no net rotation and no net spin relative to the a-priori catalog "
     "(six constraints, uniform weights over the {n} observed stars)"
@@ -542,14 +553,29 @@ class _State:
 
 
 @dataclass
+class _Factorised:
+    """A factorised reduced matrix and what its steps and formal errors need (internal).
+
+    Kept between Gauss–Newton iterations: later steps solve with it ("chord" steps) while
+    it contracts well, and the formal errors and diagnostics read the last one.
+    """
+
+    fac: BlockTridiagonalCholesky  # Cholesky of N + G_E G_Eᵀ
+    lin: _Linear  # the linearisation N was assembled from
+    scale_cols: np.ndarray  # [6] column scale of the gauge modes (rad⁻¹ or yr/rad)
+    GE: np.ndarray  # [5 n_s, 6] the scaled gauge modes on the patch, added to block 0
+    w_obs: np.ndarray  # [n_obs] the weights N was assembled with (1/m)
+    border: dict  # the bordered system of the step that made it (formal errors, diagnostics)
+
+
+@dataclass
 class _Step:
     """One Gauss–Newton step's solution of the reduced, bordered system (internal)."""
 
     dxs: np.ndarray  # [n_s, 5] star updates
     dy: np.ndarray  # [n_t, n_tp] tile updates
     dg: float  # global length update, m
-    fac: BlockTridiagonalCholesky
-    border: dict  # the bordered system, reused by the formal errors and diagnostics
+    full: bool  # True: N was assembled and factorised for this step; False: a chord step
 
 
 def _solve(
@@ -584,6 +610,13 @@ def _solve(
     eps_m = 0.0
     if excess_noise and it.status == 0:
         eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings)
+    stale = it.F is not None and it.F.w_obs is not pb.w_obs  # weights changed since
+    if (it.status == 0 or stale) and (formal_errors or diagnostics):
+        # The formal errors are those of the converged state and the final weights: one
+        # factorisation there (its step, below the tolerance, is not applied).  A solution
+        # stopped at max_iterations keeps the matrix of its last factorised step instead.
+        it.F = _step(pb, st, _linearise(pb, st), timings, None)[1]
+        it.kinds.append("final")
     sol = _finish(pb, st, it, baseline_length, formal_errors, diagnostics, timings, t_start)
     sol.excess_noise_m = eps_m
     sol.chi2_reduced_formal = chi2_formal
@@ -661,19 +694,21 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings):
         if settled or eps == 0.0:
             break
         t0 = time.perf_counter()
-        nxt = _iterate(pb, st, max_iterations, tolerance_uas, timings)
+        # The factorisation of the old weights goes on as a chord matrix: a relative change
+        # of the weights by ε²/(σ² + ε²) slows the contraction only by about that much (and
+        # a poor contraction makes _iterate factorise again).
+        nxt = _iterate(pb, st, max_iterations, tolerance_uas, timings, it.F)
         nxt.iterations += it.iterations
         nxt.history = it.history + nxt.history
         nxt.breakdown = it.breakdown + nxt.breakdown
         nxt.chi2_hist = it.chi2_hist + nxt.chi2_hist
+        nxt.kinds = it.kinds + nxt.kinds
         it = nxt
         timings["excess_noise_s"] = timings.get("excess_noise_s", 0.0) + time.perf_counter() - t0
         if it.status != 0:
             break
-    # The formal errors use the last factorisation: make it the one of the final weights (its
-    # step, below the tolerance by now, is not applied).
-    it.lin = _linearise(pb, st)
-    it.step = _step(pb, st, it.lin, timings)
+    # The formal errors of the final weights come from the factorisation that _solve makes at
+    # the converged state.
     return eps, it
 
 
@@ -803,19 +838,30 @@ def _star_sums(pb: _Problem, lin: _Linear, v: np.ndarray) -> np.ndarray:
     return out
 
 
-def _assemble(pb: _Problem, lin: _Linear, timings: dict):
-    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
-    t0 = time.perf_counter()
-    net = pb.net
-    b_s = _star_sums(pb, lin, _project(lin.U, lin.rt))
+def _rhs(pb: _Problem, lin: _Linear):
+    """The reduced right-hand side and the border terms of the global length (if any).
+
+    Returns ``b_s`` [5 n_s] = Σ_t Ãᵀ(I − P_t) r and a dict with ``n_sg`` [5 n_s], ``n_gg`` and
+    ``b_g`` (empty without a global length).
+    """
+    qr = _project(lin.U, lin.rt)
+    b_s = _star_sums(pb, lin, qr)
     border = {}
     if pb.has_global:
         qg = _project(lin.U, lin.gt)
         border = dict(
             n_sg=_star_sums(pb, lin, qg).reshape(-1),
             n_gg=float(np.sum(lin.gt * qg)),
-            b_g=float(np.sum(lin.gt * _project(lin.U, lin.rt))),
+            b_g=float(np.sum(lin.gt * qr)),
         )
+    return b_s.reshape(-1), border
+
+
+def _assemble(pb: _Problem, lin: _Linear, timings: dict):
+    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
+    t0 = time.perf_counter()
+    net = pb.net
+    b_s, border = _rhs(pb, lin)
     acc = np.empty((len(net.uniq_sa), 25))
     chunks = _chunks(net.group_starts, len(net.pair_t), pb.chunk_pairs)
     for c0, c1, u0, u1 in tqdm(
@@ -840,7 +886,7 @@ def _assemble(pb: _Problem, lin: _Linear, timings: dict):
         Dk = np.tril(diag[k])
         diag[k] = Dk + np.tril(Dk, -1).T
     timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
-    return diag, sub, b_s.reshape(-1), border
+    return diag, sub, b_s, border
 
 
 def _constraints(pb: _Problem, st: _State):
@@ -913,22 +959,37 @@ def _bordered_solve(pb: _Problem, fac, b_s, border, Gs, GE, cs):
     return dx, dg, dict(Acol=Acol, ZA=ZA, M=M, n_b=n_b)
 
 
-def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict) -> _Step:
-    """Assemble, factor and solve one Gauss–Newton step; back-substitute the tile updates."""
-    diag, sub, b_s, border = _assemble(pb, lin, timings)
-    G, c = _constraints(pb, st)
-    d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
-    d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
-    scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
-    Gs = G * scale_cols
-    cs = c * scale_cols
-    GE = np.where(pb.patch[:, None], Gs, 0.0)
+def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised | None):
+    """One Gauss–Newton step; back-substitute the tile updates.  Returns (step, factorised).
+
+    Without ``F`` the reduced matrix of ``lin`` is assembled and factorised (a full step).
+    With ``F`` its factorisation is reused as the matrix and only the right-hand side is new
+    (a chord step): the step still solves for the exact gradient of the current state, so
+    the iteration has the same fixed point; the matrix only sets how fast it gets there.
+    """
+    if F is None:
+        diag, sub, b_s, border = _assemble(pb, lin, timings)
+        d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
+        d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
+        scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
+        G, c = _constraints(pb, st)
+        GE = np.where(pb.patch[:, None], G * scale_cols, 0.0)
+        t0 = time.perf_counter()
+        fac = _factor(pb, diag, sub, GE)
+        del diag, sub
+        timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
+        F = _Factorised(fac, lin, scale_cols, GE, pb.w_obs, {})
+    else:
+        t0 = time.perf_counter()
+        b_s, border = _rhs(pb, lin)
+        timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
+        G, c = _constraints(pb, st)
+    full = F.lin is lin
     t0 = time.perf_counter()
-    fac = _factor(pb, diag, sub, GE)
-    del diag, sub
-    timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
-    t0 = time.perf_counter()
-    dx, dg, border_solution = _bordered_solve(pb, fac, b_s, border, Gs, GE, cs)
+    Gs = G * F.scale_cols
+    dx, dg, border_solution = _bordered_solve(pb, F.fac, b_s, border, Gs, F.GE, c * F.scale_cols)
+    if full:
+        F.border = border_solution
     # Back-substitution of the tile updates.
     net, n_s = pb.net, pb.n_s
     dxs = dx.reshape(n_s, 5)
@@ -939,7 +1000,7 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict) -> _Step:
     wt = np.einsum("tip,ti->tp", lin.U, zres)
     dy = np.linalg.solve(lin.R, wt[..., None])[..., 0]
     timings["solve_s"] = timings.get("solve_s", 0.0) + time.perf_counter() - t0
-    return _Step(dxs, dy, dg, fac, border_solution)
+    return _Step(dxs, dy, dg, full), F
 
 
 def _update_sizes(pb: _Problem, st: _State, lin: _Linear, s: _Step) -> tuple[float, dict]:
@@ -993,29 +1054,40 @@ class _Iterations:
     history: list
     breakdown: list
     chi2_hist: list
-    lin: _Linear | None
-    step: _Step | None
+    F: _Factorised | None  # the last factorisation (formal errors, diagnostics, chord steps)
+    kinds: list  # per step: "full" (factorised) or "chord"; "final" for the formal errors
 
 
-def _iterate(pb: _Problem, st: _State, max_iterations, tolerance_uas, timings) -> _Iterations:
-    """Gauss–Newton iterations until the largest update is below the tolerance."""
+def _iterate(
+    pb: _Problem, st: _State, max_iterations, tolerance_uas, timings, F: _Factorised | None = None
+) -> _Iterations:
+    """Gauss–Newton iterations until the largest update is below the tolerance.
+
+    The first step factorises (unless ``F`` is given); later steps reuse the factorisation as
+    chord steps while each shrinks the update by at least :data:`CHORD_CONTRACTION`, and
+    factorise again after one that does not.  After the first step from the a-priori point
+    the Jacobian changes by ~1e-6 relative, so the chord steps contract by ~1e-6 each: as
+    fast as Newton's at a fraction of the cost.
+    """
     it = _Iterations(1, f"maximum number of iterations ({max_iterations}) reached", 0, [], [], [],
-                     None, None)  # fmt: skip
+                     F, [])  # fmt: skip
     bar = tqdm(
         total=max_iterations, desc="gridfit", unit="it", disable=not pb.progress, leave=False
     )
     while it.iterations < max_iterations:
         it.iterations += 1
         t0 = time.perf_counter()
-        it.lin = _linearise(pb, st)
-        it.chi2_hist.append(it.lin.chi2)
+        lin = _linearise(pb, st)
+        it.chi2_hist.append(lin.chi2)
         timings["linearise_s"] = timings.get("linearise_s", 0.0) + time.perf_counter() - t0
-        it.step = _step(pb, st, it.lin, timings)
-        max_upd, upd = _update_sizes(pb, st, it.lin, it.step)
+        step, it.F = _step(pb, st, lin, timings, it.F)
+        it.kinds.append("full" if step.full else "chord")
+        max_upd, upd = _update_sizes(pb, st, lin, step)
+        poor = not step.full and bool(it.history) and max_upd > CHORD_CONTRACTION * it.history[-1]
         it.history.append(max_upd)
         it.breakdown.append(upd)
-        _apply(pb, st, it.step)
-        bar.set_postfix(max_update_uas=f"{max_upd:.3g}", chi2=f"{it.lin.chi2:.4g}")
+        _apply(pb, st, step)
+        bar.set_postfix(max_update_uas=f"{max_upd:.3g}", chi2=f"{lin.chi2:.4g}")
         bar.update(1)
         if max_upd < tolerance_uas:
             it.status = 0
@@ -1023,6 +1095,8 @@ def _iterate(pb: _Problem, st: _State, max_iterations, tolerance_uas, timings) -
                 f"converged: largest update {max_upd:.3g} µas < tolerance {tolerance_uas:g} µas"
             )
             break
+        if poor:
+            it.F = None  # the chord matrix has drifted too far: factorise at the next step
     bar.close()
     return it
 
@@ -1050,10 +1124,10 @@ def _finish(
         "n_blocks": len(net.blocks),
         "max_block_params": int(max(5 * (s1 - s0) for s0, s1 in net.blocks)),
     }
-    fac, border = it.step.fac, it.step.border
+    fac, border = it.F.fac, it.F.border
     if formal_errors:
         t0 = time.perf_counter()
-        sig_x, sig_t_est, sig_g = _formal_errors(fac, border, it.lin, net, n_tp, has_global)
+        sig_x, sig_t_est, sig_g = _formal_errors(fac, border, it.F.lin, net, n_tp, has_global)
         sig_t[:, :n_tp] = sig_t_est
         if has_global:
             sig_t[:, 3] = sig_g
@@ -1096,7 +1170,7 @@ def _finish(
         residuals_m=resid,
         excluded_tiles=pb.small,
         n_obs_flagged=pb.n_flagged,
-        extra={"update_breakdown_uas": it.breakdown},
+        extra={"update_breakdown_uas": it.breakdown, "steps": it.kinds},
     )
 
 

@@ -60,7 +60,20 @@ def plant_tiles(
     tiles = _tile_rows(schedule)
     ids = tiles["tile_id"].to_numpy(np.int64)
     draws = np.array([stream(seed, "gridfit.synthetic", int(t)).normal(size=4) for t in ids])
-    draws = draws.reshape(len(ids), 4)
+    return _planted(tiles, draws.reshape(len(ids), 4), rot_sigma_arcsec, offset_sigma_m,
+                    length_sigma_m, global_length_offset_m)  # fmt: skip
+
+
+def _planted(
+    tiles: pd.DataFrame,
+    draws: np.ndarray,
+    rot_sigma_arcsec: float = 0.1,
+    offset_sigma_m: float = 3e-6,
+    length_sigma_m: float = 0.0,
+    global_length_offset_m: float = 0.0,
+) -> pd.DataFrame:
+    """The planted tile table from the tiles' rows (sorted by id) and their draws [n_t, 4]."""
+    ids = tiles["tile_id"].to_numpy(np.int64)
     L0 = np.linalg.norm(tiles[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64), axis=1)
     return pd.DataFrame(
         {
@@ -71,6 +84,35 @@ def plant_tiles(
             "length_m": L0 + draws[:, 3] * length_sigma_m + global_length_offset_m,
         }
     )
+
+
+def _tile_draws(seed: int, tile_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Each tile's stream: its four planted draws, then one unit normal per observation.
+
+    Parameters
+    ----------
+    seed : int
+        Run seed.
+    tile_id : ndarray[N] of int
+        Tile of each observation, sorted (observations of a tile in slot order).
+
+    Returns
+    -------
+    draws : ndarray[n_t, 4]
+        The planted draws of the tiles in id order.
+    noise : ndarray[N]
+        Unit-variance noise of each observation.
+    """
+    bounds = np.flatnonzero(np.diff(tile_id)) + 1
+    starts = np.concatenate([[0], bounds])
+    stops = np.concatenate([bounds, [len(tile_id)]])
+    draws = np.empty((len(starts), 4))
+    noise = np.empty(len(tile_id))
+    for k, (a, b) in enumerate(zip(starts, stops, strict=True)):
+        g = stream(seed, "gridfit.synthetic", int(tile_id[a]))
+        draws[k] = g.normal(size=4)  # the tile's planted draws come first in its stream
+        noise[a:b] = g.normal(size=b - a)
+    return draws, noise
 
 
 def synthetic_delays(
@@ -116,6 +158,15 @@ def synthetic_delays(
     if not sigma_m > 0:
         raise ValueError(f"sigma_m = {sigma_m}: the synthetic formal error must be > 0")
     sched = schedule.sort_values(["tile_id", "slot"]).reset_index(drop=True)
+    tile_id = sched["tile_id"].to_numpy(np.int64)
+    noise = np.zeros(len(sched))
+    if add_noise:
+        # One stream per tile gives its four planted draws and then its noise: building the
+        # ~27 000 generators once, not once for the tiles and again for the noise.
+        draws, noise = _tile_draws(seed, tile_id)
+        noise *= sigma_m
+        if tiles is None:
+            tiles = _planted(_tile_rows(sched), draws, **plant_kw)
     if tiles is None:
         tiles = plant_tiles(sched, seed, **plant_kw)
     tp = tiles.set_index("tile_id").loc[sched["tile_id"].to_numpy()]
@@ -132,17 +183,6 @@ def synthetic_delays(
         np.float64
     )
     breg = sched[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
-    noise = np.zeros(len(sched))
-    if add_noise:
-        tile_id = sched["tile_id"].to_numpy(np.int64)
-        bounds = np.flatnonzero(np.diff(tile_id)) + 1
-        starts = np.concatenate([[0], bounds])
-        stops = np.concatenate([bounds, [len(sched)]])
-        for a, b in zip(starts, stops, strict=True):
-            g = stream(seed, "gridfit.synthetic", int(tile_id[a]))
-            g.normal(size=4)  # the tile's planted draws come first in its stream
-            noise[a:b] = g.normal(size=b - a)
-        noise *= sigma_m
     out = pd.DataFrame(
         {
             "obs_id": sched["obs_id"].to_numpy(np.int64),
