@@ -100,8 +100,8 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max
 
 def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk, gauge_map):
     """Walks at the centres of steps ``j0 … j0 + k − 1``: the bridge is advanced knot by knot
-    (``z_walk[:, q]`` for the q-th knot of the block) as the step loop would, and each knot's
-    steps interpolated at once.
+    (``z_walk[:, q]`` for the q-th knot of the block) as the step loop would, and every step
+    interpolated between its two knots at once.
 
     Returns
     -------
@@ -109,24 +109,34 @@ def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk
         The delay-line channels, m.
     gauges : Tensor[B, k, P]
         The gauge channels mapped by ``gauge_map [38, P]``: a walk is linear between knots, so
-        the knots are mapped (one product per observation and knot) and then interpolated.
+        the knots and their differences are mapped (one product per observation) and then
+        interpolated.
     first : Tensor[B, 38] or None
         The gauge channels at step 0 (``j0 == 0``), for the first step's explicit gauges.
     """
-    lines, gauges, first = [], [], None
+    values, times = [walk.next], [walk.t_next]
     for q, a in enumerate(range(0, k, knot)):
-        j = j0 + a
-        walk.advance(min(j + knot, n_steps) * tau * 1e-3, z_walk[:, q])
-        steps = torch.arange(j, j0 + min(a + knot, k), dtype=torch.float64, device=walk.sig.device)
-        t_s = (steps + 0.5) * tau * 1e-3
-        w = ((t_s - walk.t_prev) / (walk.t_next - walk.t_prev))[None, :, None]
-        ends = torch.stack([walk.prev, walk.next - walk.prev], dim=1)  # [B, 2, 41]
-        mapped = ends[..., :N_GAUGE] @ gauge_map.expand(ends.shape[0], -1, -1)  # [B, 2, P]
-        gauges.append(mapped[:, :1] + w * mapped[:, 1:])
-        lines.append(ends[:, :1, N_GAUGE:] + w * ends[:, 1:, N_GAUGE:])
-        if j == 0:
-            first = walk.at_many(t_s[:1])[:, 0, :N_GAUGE]
-    return torch.cat(lines, dim=1), torch.cat(gauges, dim=1), first
+        walk.advance(min(j0 + a + knot, n_steps) * tau * 1e-3, z_walk[:, q])
+        values.append(walk.next)
+        times.append(walk.t_next)
+    knots = torch.stack(values, dim=1)  # [B, n_knots + 1, 41]
+    steps = np.arange(j0, j0 + k)
+    q = (steps - j0) // knot  # each step's knot interval
+    t_s = (steps + 0.5) * tau * 1e-3
+    t_k = np.asarray(times)
+    dev = knots.device
+    w = torch.as_tensor((t_s - t_k[q]) / (t_k[q + 1] - t_k[q]), device=dev)[None, :, None]
+    q = torch.as_tensor(q, device=dev)
+    start, step = knots[:, :-1], knots[:, 1:] - knots[:, :-1]  # [B, n_knots, 41]
+    ends = torch.cat([start[..., :N_GAUGE], step[..., :N_GAUGE]], dim=1)
+    mapped = ends @ gauge_map.expand(ends.shape[0], -1, -1)  # [B, 2 n_knots, P]
+    n_knots = start.shape[1]
+    gauges = mapped[:, :n_knots].index_select(1, q) + w * mapped[:, n_knots:].index_select(1, q)
+    lines = start[..., N_GAUGE:].index_select(1, q) + w * step[..., N_GAUGE:].index_select(1, q)
+    first = None
+    if j0 == 0:
+        first = start[:, 0, :N_GAUGE] + w[:, 0] * step[:, 0, :N_GAUGE]
+    return lines, gauges, first
 
 
 def simulate_batch_fast(

@@ -32,6 +32,7 @@ __all__ = [
     "GenOut",
     "gen_step",
     "BlockGen",
+    "StepGen",
     "vibration_mean_factor",
     "vibration_interval_factor",
     "rotate_rows_small",
@@ -178,34 +179,92 @@ def gen_step(static: GenStatic, step: int, geometry: Geometry = SIM_CLASSIC) -> 
     second order in the nm vibration, |δ⊥|²/2L ~ 10⁻¹⁸ m (as is the difference between the
     mean of the lengths and the length of the mean positions).
     """
+    return StepGen(static, geometry)(step)
+
+
+class _Phases(NamedTuple):
+    """What GEN's addition-theorem vibration needs per batch (see :class:`StepGen`)."""
+
+    base0: Tensor  # [3, 3] still baselines
+    w: Tensor  # [N, 3] angular frequencies, rad/s
+    ends: Tensor  # [6] baseline end fiducials, [start, end] per interferometer
+    gauge_s: Tensor  # [B, 3N] A·mean factor·sin θ
+    gauge_c: Tensor  # [B, 3N] A·mean factor·cos θ
+    end_s: Tensor  # [B, 6, 3] A·sub factor·sin θ at the baseline ends
+    end_c: Tensor  # [B, 6, 3]
+
+
+def _phases(static: GenStatic, geometry: Geometry) -> _Phases:
+    """θ = ω t₀ + φ of every vibrating coordinate, as amplitude-weighted sin θ and cos θ."""
     dev = static.t0_tile_s.device
-    n_sub = static.n_sub
-    frac = (torch.arange(n_sub, dtype=torch.float64, device=dev) + 0.5) / n_sub
-    t_c = static.t0_tile_s + (step + 0.5) * static.step_s  # [B]
-    t = static.t0_tile_s[:, None] + (step + frac) * static.step_s  # [B, S]
-    ang = rocking_angles(t, static.rock_amplitude_rad, static.rock_slot_s)  # [B, S, 3]
-    s_true = rotate_rows_small(static.s_body[:, None], ang[:, :, None, :])  # [B, S, 4, 3]
     b_idx = torch.as_tensor(geometry.baseline_array, device=dev)
     pos0 = static.positions_m
-    base0 = pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]]
-    if static.vib_amplitude_m > 0.0:
-        w = (2.0 * math.pi) * static.vib_freq_hz  # [N, 3]
-        # Sub-step vibration of the baseline end points only: [start, end] per interferometer.
-        ends = b_idx.reshape(-1)
-        arg = t[:, :, None, None] * w[ends] + static.vib_phase_rad[:, None, ends]  # [B, S, 6, 3]
-        vib = (static.vib_amplitude_m * static.vib_sub_factor[ends]) * torch.sin(arg)
-        base = base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
-        disp = (static.vib_amplitude_m * static.vib_mean_factor) * torch.sin(
-            t_c[:, None, None] * w + static.vib_phase_rad
-        )
-        gauges = static.gauge0_m + disp.reshape(disp.shape[0], -1) @ static.gauge_jac_t
-    else:
-        base = base0.expand(t.shape[0], n_sub, -1, -1)
-        gauges = static.gauge0_m.expand(t.shape[0], -1)
-    # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
-    base4 = torch.cat([base, base[:, :, :1]], dim=2)
-    delay = (base4 * s_true).sum(-1)  # [B, S, 4]
-    return GenOut(delay, gauges, ang[..., 0].mean(dim=1))
+    w = (2.0 * math.pi) * static.vib_freq_hz
+    theta = static.t0_tile_s[:, None, None] * w + static.vib_phase_rad  # [B, N, 3]
+    amp = static.vib_amplitude_m * static.vib_mean_factor
+    ends = b_idx.reshape(-1)
+    amp_sub = static.vib_amplitude_m * static.vib_sub_factor[ends]  # [6, 3]
+    return _Phases(
+        base0=pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]],
+        w=w,
+        ends=ends,
+        gauge_s=(amp * torch.sin(theta)).flatten(-2),
+        gauge_c=(amp * torch.cos(theta)).flatten(-2),
+        end_s=amp_sub * torch.sin(theta[:, ends]),
+        end_c=amp_sub * torch.cos(theta[:, ends]),
+    )
+
+
+class StepGen:
+    """GEN for the full simulator: :func:`gen_step` with the batch's vibration phases kept.
+
+    Parameters
+    ----------
+    static : GenStatic
+    geometry : Geometry
+
+    Notes
+    -----
+    The vibration sin(ω t + φ) at t = t₀ + s, with the offset s from the span start shared by
+    the batch, is evaluated by the addition theorem as sin θ cos ψ + cos θ sin ψ with θ = ω t₀ + φ
+    per observation (here, once) and ψ = ω s per step (a few dozen values, shared): no
+    transcendental call per observation and step (the arguments reach 10⁵ rad, where a
+    vectorised sine falls back to its slow range reduction).  The two forms differ by the
+    rounding of the arguments, ~10⁻¹¹ rad at 10⁵ rad, i.e. ~10⁻²⁰ m on the nanometre vibration.
+    The truth delays are :func:`rotated_dots` of the rocking rotation vectors.
+    """
+
+    def __init__(self, static: GenStatic, geometry: Geometry = SIM_CLASSIC):
+        self.static = static
+        dev = static.t0_tile_s.device
+        self.ph = _phases(static, geometry)
+        self.vibrating = static.vib_amplitude_m > 0.0
+        self.star_baseline = torch.tensor([0, 1, 2, 0], device=dev)
+        self.frac = (
+            torch.arange(static.n_sub, dtype=torch.float64, device=dev) + 0.5
+        ) / static.n_sub
+        self.w_ends, self.w_flat = self.ph.w[self.ph.ends], self.ph.w.flatten()
+
+    def __call__(self, step: int) -> GenOut:
+        """Truth at the sub-step midpoints of step ``step`` (as :func:`gen_step`)."""
+        st, ph = self.static, self.ph
+        offs = (step + self.frac) * st.step_s  # [S], s from the span start
+        t = st.t0_tile_s[:, None] + offs  # [B, S]
+        ang = rocking_angles(t, st.rock_amplitude_rad, st.rock_slot_s)  # [B, S, 3]
+        B = t.shape[0]
+        if self.vibrating:
+            psi = offs[:, None, None] * self.w_ends  # [S, 6, 3]
+            vib = ph.end_s[:, None] * torch.cos(psi) + ph.end_c[:, None] * torch.sin(psi)
+            base = ph.base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])  # [B, S, 3, 3]
+            psi_c = ((step + 0.5) * st.step_s) * self.w_flat  # [3N], at the step centre
+            disp = ph.gauge_s * torch.cos(psi_c) + ph.gauge_c * torch.sin(psi_c)  # [B, 3N]
+            gauges = torch.addmm(st.gauge0_m, disp, st.gauge_jac_t)
+        else:
+            base = ph.base0.expand(B, st.n_sub, -1, -1)
+            gauges = st.gauge0_m.expand(B, -1)
+        # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
+        base4 = base.index_select(2, self.star_baseline)
+        return GenOut(rotated_dots(st.s_body, ang, base4), gauges, ang[..., 0].mean(dim=1))
 
 
 class BlockGen:
@@ -238,31 +297,22 @@ class BlockGen:
             raise ValueError(f"BlockGen needs one sub-step per step, got n_sub = {static.n_sub}")
         self.static = static
         dev = static.t0_tile_s.device
-        b_idx = torch.as_tensor(geometry.baseline_array, device=dev)
-        pos0 = static.positions_m
-        self.base0 = pos0[b_idx[:, 1]] - pos0[b_idx[:, 0]]  # [3, 3]
+        ph = _phases(static, geometry)
+        self.base0 = ph.base0
         self.vibrating = static.vib_amplitude_m > 0.0
         self.star_baseline = torch.tensor([0, 1, 2, 0], device=dev)
         if not self.vibrating:
             return
-        w = (2.0 * math.pi) * static.vib_freq_hz  # [N, 3]
-        psi = ((torch.arange(n_steps, dtype=torch.float64, device=dev) + 0.5) * static.step_s)[
-            :, None, None
-        ] * w  # [n, N, 3]
+        steps = torch.arange(n_steps, dtype=torch.float64, device=dev) + 0.5
+        psi = (steps * static.step_s)[:, None, None] * ph.w  # [n, N, 3]
         self.cos_psi, self.sin_psi = torch.cos(psi).flatten(-2), torch.sin(psi).flatten(-2)
-        theta = static.t0_tile_s[:, None, None] * w + static.vib_phase_rad  # [B, N, 3]
-        amp = static.vib_amplitude_m * static.vib_mean_factor
-        self.gauge_s = (amp * torch.sin(theta)).flatten(-2)  # [B, 3N]
-        self.gauge_c = (amp * torch.cos(theta)).flatten(-2)
-        # Sub-step vibration of the baseline end points only: [start, end] per interferometer.
+        self.gauge_s, self.gauge_c = ph.gauge_s, ph.gauge_c  # [B, 3N]
         self.psi = torch.cat([self.cos_psi, self.sin_psi], dim=-1)  # [n, 2·3N]
         self._mapped = None
-        self.ends = b_idx.reshape(-1)
-        amp_sub = static.vib_amplitude_m * static.vib_sub_factor[self.ends]  # [6, 3]
-        self.end_s = amp_sub * torch.sin(theta[:, self.ends])  # [B, 6, 3]
-        self.end_c = amp_sub * torch.cos(theta[:, self.ends])
-        self.end_cos_psi = torch.cos(psi[:, self.ends]).contiguous()  # [n, 6, 3]
-        self.end_sin_psi = torch.sin(psi[:, self.ends]).contiguous()
+        # Sub-step vibration of the baseline end points only: [start, end] per interferometer.
+        self.end_s, self.end_c = ph.end_s, ph.end_c  # [B, 6, 3]
+        self.end_cos_psi = torch.cos(psi[:, ph.ends]).contiguous()  # [n, 6, 3]
+        self.end_sin_psi = torch.sin(psi[:, ph.ends]).contiguous()
 
     def _mapped_table(self, gauge_map: Tensor) -> Tensor:
         """``[B, 2·3N, P]``: the mapped vibration of the lengths, (ℓ − ℓ_still) @ gauge_map, is

@@ -32,7 +32,7 @@ from torch import Tensor
 from fullsim.batch import BatchResult, BatchSetup, delay_table, prepare_batch
 from fullsim.dp import DelayLines, Predictor, Processing, regularised_delay
 from fullsim.fring import FitMatrices, estimate_fringes
-from fullsim.gen import gen_step
+from fullsim.gen import StepGen
 from fullsim.instrument import Instrument
 from fullsim.mission.config import Config
 from fullsim.observers import Diagnostics, ErrorRecorder, LoopObserver
@@ -67,6 +67,7 @@ class LoopConstants:
     fit_opts: dict
     perfect_fringe: bool
     n_ms: int
+    gen: StepGen
 
     @property
     def B(self) -> int:
@@ -267,6 +268,7 @@ def _constants(cfg: Config, su: BatchSetup, guide_mag: np.ndarray) -> LoopConsta
         fit_opts=ins.fit_options(),
         perfect_fringe=cfg.fringe.perfect_fringe,
         n_ms=su.lead_ms + su.integ_ms,
+        gen=StepGen(su.static, su.geometry),
     )
 
 
@@ -309,7 +311,7 @@ def _millisecond(loop, sci, blk, dp, m: int, i: int, observers) -> None:
     su, B, nb, n_sub = loop.setup, loop.B, loop.n_bins, loop.n_sub
     t_ms = m + 0.5
     # GEN
-    g = gen_step(su.static, m, su.geometry)
+    g = loop.gen(m)
     d_geo = g.delay_m[:, :, :3]  # [B, S, 3]
     # Delay lines, set by the previous millisecond's feed-forward.
     if m == 0:

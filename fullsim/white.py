@@ -227,21 +227,37 @@ def _poisson_exact(k: Tensor, mu: Tensor, z: Tensor) -> Tensor:
     P(X <= k) = Q(k + 1, μ) and P(X > k) = P(k + 1, μ) (regularised incomplete gamma
     functions); the comparison is made in the tail that keeps precision (the lower one for
     z <= 0, the upper one against Φ(−z) for z > 0), and the neighbour k − 1 is reached by adding
-    or removing pmf(k).  The first step fixes each element's direction, so the search ends even
-    where rounding makes two neighbouring decisions disagree (within ~1e-16 of a CDF value).
+    or removing pmf(k).  The two tails are settled apart (:func:`_settle`), so each element
+    evaluates only the incomplete gamma function of its own tail.
     """
     upper = z > 0
+    if bool(upper.all()) or not bool(upper.any()):
+        return _settle(k, mu, z, bool(upper[0]))
+    out = torch.empty_like(k)
+    for side in (False, True):
+        sel = (upper == side).nonzero(as_tuple=True)[0]
+        out[sel] = _settle(k[sel], mu[sel], z[sel], side)
+    return out
+
+
+def _settle(k: Tensor, mu: Tensor, z: Tensor, upper: bool) -> Tensor:
+    """:func:`_poisson_exact` for elements of one tail (z > 0 if ``upper``).
+
+    The first step fixes each element's direction, so the search ends even where rounding
+    makes two neighbouring decisions disagree (within ~1e-16 of a CDF value).
+    """
     # Φ through erfc: torch.special.ndtr underflows to 0 below z ≈ −8.
-    u = 0.5 * torch.special.erfc(z * -_SQRT_HALF)
-    t = 0.5 * torch.special.erfc(z * _SQRT_HALF)
+    target = 0.5 * torch.special.erfc(z * (_SQRT_HALF if upper else -_SQRT_HALF))
+    cdf_tail = torch.special.gammainc if upper else torch.special.gammaincc
     direction = None
     for _ in range(_MAX_EXACT_ITER):
         kp1 = k + 1.0
         pmf = torch.exp(torch.xlogy(k, mu) - mu - torch.lgamma(kp1))
-        q = torch.special.gammaincc(kp1, mu)
-        p = torch.special.gammainc(kp1, mu)
-        up = ~torch.where(upper, p <= t, q >= u)
-        down = torch.where(upper, p + pmf <= t, q - pmf >= u) & (k > 0)
+        c = cdf_tail(kp1, mu)
+        if upper:  # P(X > k) = P(k + 1, μ) against Φ(−z)
+            up, down = ~(c <= target), (c + pmf <= target) & (k > 0)
+        else:  # P(X <= k) = Q(k + 1, μ) against Φ(z)
+            up, down = ~(c >= target), (c - pmf >= target) & (k > 0)
         if direction is None:
             direction = up.to(torch.int8) - down.to(torch.int8)
         up = up & (direction > 0)
