@@ -576,13 +576,34 @@ def _run_knee(cfg: Config, out_dir, seed: int, common: dict, o: dict) -> dict[st
         "cases": table.to_dict(orient="records"),
         "options": o,
         "scale": {"n_observations": ssum.get("n_observations"), "n_grid": cfg.sky.n_grid,
-                  "n_tiles": cfg.schedule.n_tiles, "fidelity": o["fidelity"],
-                  "step_ms": cfg.fastsim.step_ms if o["fidelity"] == "fast" else 1.0},
+                  "n_tiles": cfg.schedule.n_tiles, **_simulation_scale(cfg, o, runs)},
         "sweep": {"n_tasks": res.n_tasks, "n_skipped": res.n_skipped},
         "timings_s": {"simulations_s": t_sim, "total_s": time.perf_counter() - t0},
         "outputs": files,
     }  # fmt: skip
     return write_summary(out, json_clean(summary))
+
+
+def _simulation_scale(cfg: Config, o: dict, runs: list[tuple[int, Path]]) -> dict:
+    """Fidelity, step and model version of the σ_u = 0 simulations: from the delay files'
+    provenance when they were given (``delays``), else this run's configuration."""
+    import tomllib
+
+    from fullsim.mission.io import MODEL_VERSION, read_provenance
+
+    if not o["delays"]:
+        step = cfg.fastsim.step_ms if o["fidelity"] == "fast" else 1.0
+        return {"fidelity": o["fidelity"], "step_ms": step, "model_version": MODEL_VERSION}
+    meta = [read_provenance(path) for _, path in runs]
+    fid = sorted({str(m.get("fidelity")) for m in meta})
+    steps = sorted(
+        {float(tomllib.loads(m.get("config_toml") or "").get("fastsim", {}).get("step_ms", 0.0))
+         if m.get("fidelity") == "fast" else 1.0 for m in meta}
+    )  # fmt: skip
+    versions = sorted({str(m.get("model_version")) for m in meta})
+    return {"fidelity": fid[0] if len(fid) == 1 else fid,
+            "step_ms": steps[0] if len(steps) == 1 else steps,
+            "model_version": versions[0] if len(versions) == 1 else versions}  # fmt: skip
 
 
 def _knee_table(rows: pd.DataFrame, stats: pd.DataFrame, o: dict) -> tuple[pd.DataFrame, dict]:

@@ -215,3 +215,19 @@ def test_study_at_test_scale_writes_every_output(tmp_path):
     # Rerunning resumes: every grid fit is found done.
     s2 = run_study("knee", KNEE_TEST, tmp_path / "knee", scheduler="synchronous", progress=False)
     assert s2["sweep"]["n_skipped"] == s2["sweep"]["n_tasks"]
+    # Given delay files: the summary's scale is theirs, not the configuration's step.
+    from fullsim.mission.io import MODEL_VERSION
+    from studies.common import load_study_config
+
+    cfg, _ = load_study_config(KNEE_TEST)
+    step = cfg.fastsim.step_ms
+    other = cfg.with_overrides(fastsim={"step_ms": 10.0 if step != 10.0 else 20.0})
+    sim = tmp_path / "knee" / "sim" / f"fast-seed{s['seed']}" / "delays.parquet"
+    s3 = run_study(
+        "knee", other, tmp_path / "given",
+        scheduler="synchronous", progress=False, delays=[str(sim)],
+        schedule=str(tmp_path / "knee" / "schedule"), cases=["cubic-radius"], anchor_seeds=1,
+    )  # fmt: skip
+    assert s3["scale"]["step_ms"] == step and s3["scale"]["fidelity"] == "fast"
+    assert s3["scale"]["model_version"] == MODEL_VERSION
+    assert s3["seeds"] == [s["seed"]]
