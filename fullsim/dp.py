@@ -291,6 +291,8 @@ class Processing:
             |r P| = |r U|; Mₙ S are the moves of the three baselines (S: x_end − x_start of
             each, flattened row-major as ``[3, 3]``).
         """
+        if self.state.gain.dim() != 2:
+            raise ValueError("the block maps need the shared structure gain (no relinearize)")
         x = self.setup.static.positions_m  # [N, 3], as built
         jac_t = self.solver.jacobian(x).transpose(-1, -2)  # [3N, M]
         gain_t = self.state.gain.transpose(-1, -2)  # [M, 3N]
@@ -301,6 +303,15 @@ class Processing:
         post = torch.eye(n_gauge, dtype=x.dtype, device=x.device) - lin @ jac_t
         val, vec = torch.linalg.eigh(post @ post.T)
         n_resid = n_gauge - int(self.solver.n_unknowns)
+        # Kept: 1 within ~5e-12 (the iterations' residual contraction); dropped: ~1e-15.
+        if not (
+            float((val[n_gauge - n_resid :] - 1.0).abs().max()) < 1e-6
+            and float(val[: n_gauge - n_resid].abs().max()) < 1e-12
+        ):
+            raise ValueError(
+                "the structure iterations' residual map is not a projector here (eigenvalues "
+                f"of P Pᵀ: {val.tolist()}): the block form of DP does not apply"
+            )
         resid = vec[:, n_gauge - n_resid :] * torch.sqrt(val[n_gauge - n_resid :])
         # Baseline selector: B = x_end − x_start with the positions flattened as [N·3].
         sel = torch.zeros(n_coord // 3, 3, 3, 3, dtype=x.dtype, device=x.device)
