@@ -197,8 +197,9 @@ def simulate_batch_fast(
     # Walk knots every ~100 ms; normals drawn for ~1 s of steps at a time (fewer calls), and
     # the steps evaluated as tensors over time in chunks small enough to stay in cache: nothing
     # in a step depends on the step before except the structure and attitude solutions'
-    # starting point, which Processing.step_block takes from the chunk's start (its notes
-    # give the accuracy).
+    # starting point: Processing.step_block linearises the structure about the observation's
+    # first solution and starts the attitude from the chunk's start (its notes give the
+    # accuracy).
     knot = max(1, WALK_KNOT_MS // tau)
     chunk = knot * max(1, CHUNK_STEPS // knot)
     # Each stream continues across draws, so the block length changes no number.

@@ -2,7 +2,8 @@
 
 Both draw the same random numbers in the same order; they differ in how DP's structure and
 attitude solutions are reached: the reference tracks them with one Gauss–Newton iteration per
-step from the step before, the blocks solve each step with two iterations from the block's start.
+step from the step before, the blocks solve each step with two iterations as one linear map about
+the observation's first structure solution (the attitude from the block's start).
 The reference's tracking lags the exact solution by ~1e-13 m (its iteration contracts by ~1e-4
 against nanometre moves per step), so the two must agree to well below a picometre per
 observation, four orders below the per-observation noise (~0.3 nm), with everything else equal.
