@@ -224,47 +224,53 @@ def expected_counts(
 def _poisson_exact(k: Tensor, mu: Tensor, z: Tensor) -> Tensor:
     """Settle k = min{k >= 0 : P(X <= k) >= Φ(z)} exactly, stepping from a start k by ±1.
 
-    P(X <= k) = Q(k + 1, μ) and P(X > k) = P(k + 1, μ) (regularised incomplete gamma
-    functions); the comparison is made in the tail that keeps precision (the lower one for
-    z <= 0, the upper one against Φ(−z) for z > 0), and the neighbour k − 1 is reached by adding
-    or removing pmf(k).  The two tails are settled apart (:func:`_settle`), so each element
-    evaluates only the incomplete gamma function of its own tail.
+    ``k``, ``mu``, ``z`` are 1-D.  P(X <= k) = Q(k + 1, μ) and P(X > k) = P(k + 1, μ)
+    (regularised incomplete gamma functions); the comparison is made in the tail that keeps
+    precision: the lower one against Φ(z) for z <= 0, the upper one against Φ(−z) for z > 0.
+    The upper tail is compared as −P(k + 1, μ) against −Φ(−z), so both tails take the same
+    comparisons (negation is exact), and the neighbour k − 1 is reached by removing pmf(k).
+    The lower-tail elements are put first, so each incomplete gamma function is evaluated on a
+    contiguous slice of its own elements only.  The first step fixes each element's direction,
+    so the search ends even where rounding makes two neighbouring decisions disagree (within
+    ~1e-16 of a CDF value); only the elements that moved are evaluated again (about 5 % of
+    them take a second step).
     """
     upper = z > 0
-    if bool(upper.all()) or not bool(upper.any()):
-        return _settle(k, mu, z, bool(upper[0]))
-    out = torch.empty_like(k)
-    for side in (False, True):
-        sel = (upper == side).nonzero(as_tuple=True)[0]
-        out[sel] = _settle(k[sel], mu[sel], z[sel], side)
-    return out
-
-
-def _settle(k: Tensor, mu: Tensor, z: Tensor, upper: bool) -> Tensor:
-    """:func:`_poisson_exact` for elements of one tail (z > 0 if ``upper``).
-
-    The first step fixes each element's direction, so the search ends even where rounding
-    makes two neighbouring decisions disagree (within ~1e-16 of a CDF value).
-    """
-    # Φ through erfc: torch.special.ndtr underflows to 0 below z ≈ −8.
-    target = 0.5 * torch.special.erfc(z * (_SQRT_HALF if upper else -_SQRT_HALF))
-    cdf_tail = torch.special.gammainc if upper else torch.special.gammaincc
-    direction = None
+    order = torch.cat([(~upper).nonzero().squeeze(1), upper.nonzero().squeeze(1)])
+    n_low = int(order.numel() - int(upper.sum()))
+    mu_o = mu.index_select(0, order)
+    # Φ through erfc (torch.special.ndtr underflows to 0 below z ≈ −8): Φ(z) for z <= 0 and
+    # Φ(−z) for z > 0 are both erfc(|z| / √2) / 2.
+    target = 0.5 * torch.special.erfc(torch.abs(z.index_select(0, order)) * _SQRT_HALF)
+    target[n_low:] = -target[n_low:]
+    out = k.index_select(0, order)
+    kk, m, tg, n_l, idx, direction = out, mu_o, target, n_low, None, None
     for _ in range(_MAX_EXACT_ITER):
-        kp1 = k + 1.0
-        pmf = torch.exp(torch.xlogy(k, mu) - mu - torch.lgamma(kp1))
-        c = cdf_tail(kp1, mu)
-        if upper:  # P(X > k) = P(k + 1, μ) against Φ(−z)
-            up, down = ~(c <= target), (c + pmf <= target) & (k > 0)
-        else:  # P(X <= k) = Q(k + 1, μ) against Φ(z)
-            up, down = ~(c >= target), (c - pmf >= target) & (k > 0)
+        kp1 = kk + 1.0
+        pmf = torch.exp(torch.xlogy(kk, m) - m - torch.lgamma(kp1))
+        c = torch.cat(
+            [
+                torch.special.gammaincc(kp1[:n_l], m[:n_l]),
+                -torch.special.gammainc(kp1[n_l:], m[n_l:]),
+            ]
+        )
+        up = ~(c >= tg)
+        down = (c - pmf >= tg) & (kk > 0)
         if direction is None:
             direction = up.to(torch.int8) - down.to(torch.int8)
-        up = up & (direction > 0)
-        down = down & (direction < 0)
-        if not bool((up | down).any()):
-            return k
-        k = k + up.to(k.dtype) - down.to(k.dtype)
+            moving = direction != 0
+        else:
+            d = direction[idx]
+            moving = (up & (d > 0)) | (down & (d < 0))
+        sel = moving.nonzero().squeeze(1)
+        if sel.numel() == 0:
+            res = torch.empty_like(out)
+            res[order] = out
+            return res
+        n_l = int((sel < n_l).sum())
+        idx = sel if idx is None else idx[sel]
+        out[idx] += direction[idx].to(out.dtype)
+        kk, m, tg = out[idx], mu_o[idx], target[idx]
     raise RuntimeError("Poisson inversion did not converge")  # pragma: no cover
 
 
@@ -315,16 +321,21 @@ def poisson_from_normal(mean: Tensor, z: Tensor) -> Tensor:
     # NaN (μ = 0 makes the expansion 0/0) fails the comparison, so such cells are unsure.  The
     # bound also implies k >= 0 whenever dist > margin, since the exact x is positive.
     unsure = ~(dist > margin) | (za > _Z_EXPANSION_MAX)
-    idx = unsure.nonzero(as_tuple=True)
-    if idx[0].numel():
+    # One flat index (index_select) for the unsure cells: a tuple of per-axis indices costs
+    # several times more per gathered element.
+    idx = unsure.reshape(-1).nonzero().squeeze(1)
+    if idx.numel():
         # Start the search at floor(x) where the bound puts it within one step of the answer;
         # elsewhere (small μ, far tails) from the first two terms, whose error stays within a
         # few steps for every μ (the 1/√μ and 1/μ terms diverge as μ -> 0).
-        mu_u, z_u = mu[idx], z[idx]
+        def pick(v: Tensor) -> Tensor:
+            return v.reshape(-1).index_select(0, idx)
+
+        mu_u, z_u = pick(mu), pick(z)
         coarse = mu_u + z_u * torch.sqrt(mu_u) + (z_u * z_u + 2.0) / 6.0
-        near = (margin[idx] < 0.5) & (za[idx] <= _Z_EXPANSION_MAX)
-        start = torch.floor(torch.clamp(torch.where(near, x[idx], coarse), min=0.0))
-        k = k.index_put(idx, _poisson_exact(start, mu_u, z_u))
+        near = (pick(margin) < 0.5) & (pick(za) <= _Z_EXPANSION_MAX)
+        start = torch.floor(torch.clamp(torch.where(near, pick(x), coarse), min=0.0))
+        k = k.reshape(-1).index_copy(0, idx, _poisson_exact(start, mu_u, z_u)).view(k.shape)
     return k
 
 
