@@ -1,7 +1,7 @@
 """Full-simulator throughput on narrow-angle dwells (benchmarks/README.md, "Narrow-angle dwells").
 
-Times :func:`fullsim.run.simulate_batch` on the first ``n`` dwells of the quick narrow-angle
-schedule (``configs/narrow_angle_quick.toml`` with 5 s dwells), target dwells only, reference
+Times :func:`fullsim.run.simulate_batch` on the first ``n`` dwells of the medium narrow-angle
+schedule (``configs/narrow_angle_medium.toml`` with 5 s dwells), target dwells only, reference
 dwells only, or both, with one torch thread, and prints observation-ms/s and the wall time per
 simulated millisecond.  A measurement, not a test::
 
@@ -33,7 +33,7 @@ def main() -> None:
     ap.add_argument("--dwell-s", type=float, default=5.0)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    cfg = load_config(ROOT / "configs" / "narrow_angle_quick.toml").with_overrides(
+    cfg = load_config(ROOT / "configs" / "narrow_angle_medium.toml").with_overrides(
         narrow_angle={"dwell_s": args.dwell_s}
     )
     s = make_schedule(cfg)
