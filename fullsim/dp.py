@@ -153,6 +153,11 @@ def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Ten
     """
     g = good.to(torch.float64)
     n = g.sum(-1)
+    if good.shape[-1] == 0:
+        # No readout completed in any observation of the batch (an integration shorter than
+        # every star's co-add time): nothing to average, as for an observation with n = 0.
+        nan = torch.full(n.shape, torch.nan, dtype=torch.float64, device=n.device)
+        return nan, nan.clone(), n.to(torch.int64)
     # Average the offsets from the first good readout: d_reg ~ 1 m, its scatter ~ nm.  (The
     # first good one, not readout 0: a lost readout may hold anything, NaN included.)
     first = torch.argmax(good.to(torch.int8), dim=-1, keepdim=True)

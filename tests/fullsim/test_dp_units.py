@@ -220,3 +220,11 @@ def test_average_readouts_ignores_non_finite_bad_first_readout():
     assert n.item() == 2
     np.testing.assert_allclose(delay, [1 + 2e-9], rtol=0, atol=1e-15)
     np.testing.assert_allclose(sigma, [1e-9], rtol=1e-6)
+
+
+def test_average_readouts_no_readout_in_the_batch():
+    """No readout completed anywhere (R = 0): every observation as n = 0 (NaN, NaN, 0)."""
+    delay, sigma, n = average_readouts(torch.zeros(3, 0, dtype=torch.float64),
+                                       torch.zeros(3, 0, dtype=torch.bool))  # fmt: skip
+    assert n.tolist() == [0, 0, 0]
+    assert torch.isnan(delay).all() and torch.isnan(sigma).all()
