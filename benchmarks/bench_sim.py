@@ -169,6 +169,11 @@ def main() -> None:
     ap.add_argument("--fast-batch", type=int, default=512, help="surrogate batch size")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
     ap.add_argument("--out", default="benchmarks/sim_results.json")
+    ap.add_argument(
+        "--full-only",
+        action="store_true",
+        help="the full simulator only (e.g. to time an older commit's package with this script)",
+    )
     args = ap.parse_args()
     dev = args.device
     torch.set_num_threads(1)
@@ -216,6 +221,9 @@ def main() -> None:
         v[f"ratio_to_batch_{batches[0]}"] = v["obs_ms_per_s"] / ref
     results["full_best_batch"] = int(best_b)
 
+    if args.full_only:
+        _write(args, results)
+        return
     nominal = make_schedule(base)
     n_obs_nominal = len(nominal.obs_true)
     _bench_fast(args, cfg, sched, prim, dev, results, best_b, n_obs_nominal)
@@ -227,6 +235,10 @@ def main() -> None:
     hours = full_obs_ms / (best_rate * workers) / 3600
     unit = "GPU" if dev.startswith("cuda") else "core(s)"
     print(f"nominal full-simulator campaign projected {hours:.1f} h on {workers} {unit}")
+    _write(args, results)
+
+
+def _write(args, results: dict) -> None:
     results["machine"]["loadavg_end"] = os.getloadavg()
     with open(args.out, "w") as fh:
         json.dump(results, fh, indent=2)
