@@ -17,9 +17,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from scipy.linalg import cholesky, solve_triangular
-from scipy.linalg.blas import dtrmm
-from scipy.linalg.lapack import dlauum, dtrtri
+from scipy.linalg import solve_triangular
+from scipy.linalg.blas import dsyrk, dtrmm, dtrsm
+from scipy.linalg.lapack import dlauum, dpotrf, dtrtri
 
 __all__ = ["BlockTridiagonalCholesky", "NotPositiveDefiniteError"]
 
@@ -79,26 +79,28 @@ class BlockTridiagonalCholesky:
         Ld: list = []
         Ls: list = []
         for k in range(K):
-            S = diag[k] if overwrite else diag[k].copy()
+            # LAPACK/BLAS on the Fortran-order views (the transposes) of the C-order blocks, so
+            # that no call copies its operands: the lower triangle of a C-order block is the
+            # upper triangle of its transpose.
+            S = (diag[k] if overwrite else diag[k].copy()).T
             if k > 0:
-                # S −= L_{k,k−1} L_{k,k−1}ᵀ (only the lower triangle matters for potrf).
-                S -= Ls[k - 1] @ Ls[k - 1].T
-            try:
-                Lkk = cholesky(S, lower=True, overwrite_a=True, check_finite=False)
-            except np.linalg.LinAlgError as exc:
+                # S −= L_{k,k−1} L_{k,k−1}ᵀ on the triangle potrf reads: dsyrk, half the flops
+                # of the full product.
+                S = dsyrk(-1.0, Ls[k - 1].T, beta=1.0, c=S, trans=1, lower=0, overwrite_c=1)
+            U, info = dpotrf(S, lower=0, clean=1, overwrite_a=1)  # S = Uᵀ U, U = L_kkᵀ
+            if info != 0:
                 # LAPACK reports the order of the leading minor that failed.
-                msg = str(exc)
-                digits = "".join(ch if ch.isdigit() else " " for ch in msg).split()
-                local = int(digits[0]) - 1 if digits else 0
+                local = max(int(info) - 1, 0)
                 raise NotPositiveDefiniteError(
                     f"matrix not positive definite at row {offsets[k] + local}",
                     int(offsets[k] + local),
-                ) from None
-            Ld.append(Lkk)
+                )
+            Ld.append(U.T)
             if k < K - 1:
-                # L_{k+1,k} = N_{k+1,k} L_kkᵀ⁻¹, i.e. solve L_kk X = N_{k+1,k}ᵀ.
-                X = solve_triangular(Lkk, sub[k].T, lower=True, check_finite=False)
-                Ls.append(np.ascontiguousarray(X.T))
+                # L_{k+1,k} = N_{k+1,k} L_kkᵀ⁻¹, i.e. L_{k+1,k}ᵀ = U⁻ᵀ N_{k+1,k}ᵀ (dtrsm).
+                B = sub[k].T if overwrite else sub[k].T.copy(order="F")
+                X = dtrsm(1.0, U, B, side=0, lower=0, trans_a=1, overwrite_b=1)
+                Ls.append(X.T)
         return cls(sizes, offsets, Ld, Ls)
 
     @property
@@ -173,23 +175,48 @@ class BlockTridiagonalCholesky:
         Zd: list = [None] * K
         Zs: list = [None] * max(K - 1, 0)
         for k in range(K - 1, -1, -1):
-            # LAPACK on the triangles: L⁻¹ by dtrtri, L⁻ᵀL⁻¹ by dlauum (b³/3 each) and
-            # W = L_{k+1,k} L⁻¹ by dtrmm (b³), where dense products would cost 2b³ each.
-            Linv, info = dtrtri(self.diag[k], lower=1)
+            # LAPACK on the triangles, on Fortran-order views (U = L_kkᵀ is the transpose of
+            # the C-order lower factor, no copy): U⁻¹ = L⁻ᵀ by dtrtri, U⁻¹U⁻ᵀ = L⁻ᵀL⁻¹ by dlauum
+            # (b³/3 each) and Wᵀ = L⁻ᵀ L_{k+1,k}ᵀ by dtrmm (b³), where dense products would
+            # cost 2b³ each.
+            Uinv, info = dtrtri(self.diag[k].T, lower=0)
             if info != 0:
                 raise NotPositiveDefiniteError(f"singular diagonal block {k}", int(self.offsets[k]))
-            Linv = np.tril(Linv)
-            Zkk, info = dlauum(Linv, lower=1)  # lower triangle of L⁻ᵀ L⁻¹
-            Zkk = np.tril(Zkk)
-            Zkk += np.tril(Zkk, -1).T
             if k < K - 1:
-                W = dtrmm(1.0, Linv, self.sub[k], side=1, lower=1)
+                W = dtrmm(1.0, Uinv, self.sub[k].T, side=0, lower=0).T  # L_{k+1,k} L⁻¹
+            # The strict lower triangle of Uinv (the factor's zeros, kept by dtrtri) stays zero
+            # through dlauum, so the C-order view is the lower triangle of (L Lᵀ)⁻¹.
+            Zkk = dlauum(Uinv, lower=0, overwrite_c=1)[0].T
+            if k < K - 1:
                 ZW = Zd[k + 1] @ W
-                Zs[k] = -ZW
-                Zkk += W.T @ ZW
-            Zd[k] = 0.5 * (Zkk + Zkk.T)
+                _add_lower_product(Zkk, W, ZW)  # Zkk += Wᵀ Z W, lower triangle only
+                np.negative(ZW, out=ZW)
+                Zs[k] = ZW
+            # Mirror the lower triangle: exactly symmetric.
+            iu = np.triu_indices(Zkk.shape[0], 1)
+            Zkk[iu] = Zkk.T[iu]
+            Zd[k] = Zkk
         return Zd, Zs
 
     def log_det(self) -> float:
         """log det N."""
         return float(2.0 * sum(np.sum(np.log(np.diag(d))) for d in self.diag))
+
+
+def _add_lower_product(C: np.ndarray, A: np.ndarray, B: np.ndarray, panel: int = 256) -> None:
+    """``C += Aᵀ B`` on the lower triangle of ``C`` only, for a symmetric result.
+
+    Parameters
+    ----------
+    C : ndarray[n, n]
+        Updated in place; its strict upper triangle is left as it was (or partly updated).
+    A, B : ndarray[m, n]
+        With ``Aᵀ B`` symmetric (``A = W``, ``B = Z W``).
+    panel : int
+        Columns per panel: each panel's product starts at its diagonal, which saves nearly
+        half of the 2 m n² flops of the full product while keeping matrix-matrix BLAS calls.
+    """
+    n = C.shape[0]
+    for c0 in range(0, n, panel):
+        c1 = min(c0 + panel, n)
+        C[c0:, c0:c1] += A[:, c0:].T @ B[:, c0:c1]

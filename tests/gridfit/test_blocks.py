@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 import gridfit.solver as solver
-from gridfit.blocks import BlockTridiagonalCholesky
+from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
 from gridfit.solver import solve
 from gridfit.synthetic import synthetic_delays
 from tests.gridfit.test_solver import SIGMA_M
@@ -43,6 +43,35 @@ def test_selected_inverse_matches_the_dense_inverse():
                                    rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
     b = np.arange(N.shape[0], dtype=float)
     np.testing.assert_allclose(fac.solve(b), np.linalg.solve(N, b), rtol=1e-12)
+
+
+def test_large_blocks_match_the_dense_inverse_and_cholesky():
+    """Blocks wider than the 256-column panel of the symmetric product, factorised in place."""
+    N, diag, sub, off = _random_block_tridiagonal([300, 530, 270], seed=3)
+    fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+    L = np.zeros_like(N)
+    for k in range(3):
+        L[off[k] : off[k + 1], off[k] : off[k + 1]] = fac.diag[k]
+        if k < 2:
+            L[off[k + 1] : off[k + 2], off[k] : off[k + 1]] = fac.sub[k]
+    np.testing.assert_allclose(L, np.linalg.cholesky(N), rtol=0, atol=1e-12 * np.sqrt(N.max()))
+    Zd, Zs = fac.selected_inverse()
+    Z = np.linalg.inv(N)
+    for k in range(3):
+        np.testing.assert_allclose(Zd[k], Z[off[k] : off[k + 1], off[k] : off[k + 1]],
+                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
+        assert np.array_equal(Zd[k], Zd[k].T)
+    for k in range(2):
+        np.testing.assert_allclose(Zs[k], Z[off[k + 1] : off[k + 2], off[k] : off[k + 1]],
+                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
+
+
+def test_not_positive_definite_names_the_row():
+    N, diag, sub, off = _random_block_tridiagonal([6, 8, 5], seed=4)
+    diag[1][3, 3] = -1.0  # the leading minor of order 4 of block 1 fails
+    with pytest.raises(NotPositiveDefiniteError) as exc:
+        BlockTridiagonalCholesky.factor(diag, sub)
+    assert exc.value.index == off[1] + 3
 
 
 @pytest.mark.parametrize("excess_noise", [False, True])
