@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fullsim.mission.sky import position_partials
+from fullsim.mission.sky import YEAR_S, position_partials
 
 __all__ = [
     "orthonormal_axes",
@@ -213,14 +213,82 @@ def model_and_partials(
     gives the two angle columns.  The star columns are L x̂ᵀ ∂u/∂p from
     :func:`fullsim.mission.sky.position_partials`, the λ column divided by cos β for δλ*.
     """
-    u, J = position_partials(params_obs, t_s, t_ref_s, partials=True)
-    xu = np.sum(x * u, axis=-1)
+    u, A = _star_partials_along(params_obs, t_s, t_ref_s, x)
+    xu = np.einsum("ni,ni->n", x, u)
     d = length_m * xu + offset_m
-    A = length_m[:, None] * np.einsum("ni,nik->nk", x, J)
-    A[:, 0] /= np.cos(params_obs[:, 1])
+    A *= length_m[:, None]
     T = np.empty((len(d), 4), dtype=np.float64)
-    T[:, 0] = -length_m * np.sum(z * u, axis=-1)
-    T[:, 1] = length_m * np.sum(y * u, axis=-1)
+    T[:, 0] = -length_m * np.einsum("ni,ni->n", z, u)
+    T[:, 1] = length_m * np.einsum("ni,ni->n", y, u)
     T[:, 2] = 1.0
     T[:, 3] = xu
     return d, A, T
+
+
+def _star_partials_along(
+    params: np.ndarray, t_s: np.ndarray, t_ref_s: float, x: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """The position of date and x̂ᵀ ∂u/∂(δλ*, δβ, δμ_λ*, δμ_β, δϖ), one row per observation.
+
+    The same model and derivatives as :func:`fullsim.mission.sky.position_partials` (see its
+    notes), contracted with x̂ at once: x̂ᵀ(I − u uᵀ) ∂v/|v| = x̂_⊥ · ∂v/|v| with
+    x̂_⊥ = x̂ − (x̂·u) u, so each column is a few scalar products per observation instead of a
+    3×5 Jacobian and a 3×3 projector (the linearisation's largest cost).
+
+    Parameters
+    ----------
+    params : ndarray[n, 5]
+        Star parameters of each observation (rad, rad, rad/yr, rad/yr, rad).
+    t_s : ndarray[n]
+        Observation times, seconds from mission start.
+    t_ref_s : float
+        Catalog reference epoch, seconds.
+    x : ndarray[n, 3]
+        Unit vector to project on (the tile's baseline direction).
+
+    Returns
+    -------
+    u : ndarray[n, 3]
+        Unit vectors of date.
+    a : ndarray[n, 5]
+        x̂ᵀ ∂u/∂p per rad (per rad/yr for the proper motions), the first column per radian of
+        δλ* = δλ cos β.
+    """
+    lon, lat, pml, pmb, plx = (np.ascontiguousarray(params[:, i]) for i in range(5))
+    cl, sl, cb, sb = np.cos(lon), np.sin(lon), np.cos(lat), np.sin(lat)
+    phase = (2.0 * np.pi / YEAR_S) * np.asarray(t_s, dtype=np.float64)
+    r0, r1 = np.cos(phase), np.sin(phase)  # orbit_position_au: (cos φ, sin φ, 0)
+    dt = (t_s - t_ref_s) / YEAR_S
+    u0 = (cb * cl, cb * sl, sb)
+    p = (-sl, cl)  # p̂ = (−sin λ, cos λ, 0)
+    q = (-sb * cl, -sb * sl, cb)
+    ru = r0 * u0[0] + r1 * u0[1]
+    a_p, a_q = dt * pml, dt * pmb
+    v = [u0[i] + a_q * q[i] + plx * ru * u0[i] for i in range(3)]
+    v[0] += a_p * p[0] - plx * r0
+    v[1] += a_p * p[1] - plx * r1
+    inv_norm = 1.0 / np.sqrt(v[0] * v[0] + v[1] * v[1] + v[2] * v[2])
+    u = np.empty((len(lon), 3))
+    for i in range(3):
+        u[:, i] = v[i] * inv_norm
+    xs = [np.ascontiguousarray(x[:, i]) for i in range(3)]
+    xu = xs[0] * u[:, 0] + xs[1] * u[:, 1] + xs[2] * u[:, 2]
+    xp = [xs[i] - xu * u[:, i] for i in range(3)]  # x̂_⊥
+    xpp = xp[1] * p[1] + xp[0] * p[0]
+    xpq = xp[0] * q[0] + xp[1] * q[1] + xp[2] * q[2]
+    xpu0 = xp[0] * u0[0] + xp[1] * u0[1] + xp[2] * u0[2]
+    xpr = xp[0] * r0 + xp[1] * r1
+    xpdp = -(xp[0] * cl + xp[1] * sl)  # x̂_⊥ · ∂p̂/∂λ
+    rp, rq = r0 * p[0] + r1 * p[1], r0 * q[0] + r1 * q[1]
+    a = np.empty((len(lon), 5))
+    # ∂v/∂λ = cos β p̂ + Δt μ_λ* ∂p̂/∂λ − Δt μ_β sin β p̂ − ϖ ∂r_⊥/∂λ, with
+    # ∂r_⊥ = −(r·∂u₀) u₀ − (r·u₀) ∂u₀ and ∂u₀/∂λ = cos β p̂; divided by cos β for δλ*.
+    a[:, 0] = (cb * xpp + a_p * xpdp - a_q * sb * xpp + plx * cb * (rp * xpu0 + ru * xpp)) * (
+        inv_norm / cb
+    )
+    # ∂v/∂β = q̂ − Δt μ_β u₀ − ϖ ∂r_⊥/∂β with ∂u₀/∂β = q̂, ∂q̂/∂β = −u₀.
+    a[:, 1] = (xpq - a_q * xpu0 + plx * (rq * xpu0 + ru * xpq)) * inv_norm
+    a[:, 2] = dt * xpp * inv_norm
+    a[:, 3] = dt * xpq * inv_norm
+    a[:, 4] = (ru * xpu0 - xpr) * inv_norm  # ∂v/∂ϖ = −r_⊥
+    return u, a

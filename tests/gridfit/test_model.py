@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fullsim.mission.sky import MAS_RAD, unit_vector
+from fullsim.mission.sky import MAS_RAD, position_partials, unit_vector
 from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
 from gridfit.model import (
     apply_star_update,
@@ -82,6 +82,22 @@ def test_star_and_tile_partials_match_finite_differences(rot_scale):
         - model_delays(params, t, T_REF, x, L - 1e-3, C)
     ) / 2e-3
     np.testing.assert_allclose(T[:, 3], fd_l, atol=1e-10)
+
+
+def test_star_partials_equal_the_baseline_times_the_position_jacobian():
+    """The contracted star partials against L x̂ᵀ J from fullsim's 3×5 position Jacobian,
+    including stars near the poles and parallaxes and proper motions far above the nominal."""
+    params, t, x0, y0, z0, rot, L, C = random_case(2000, seed=3, rot_scale=0.05)
+    params[:10, 1] = np.linspace(-1.0, 1.0, 10) * (0.5 * np.pi - 1e-3)
+    params[10:20, 2:4] *= 1e4  # 100″/yr
+    params[20:30, 4] = 0.5 * np.pi / 180.0  # 0.5°
+    x, y, z = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])
+    d, A, T = model_and_partials(params, t, T_REF, x, y, z, L, C)
+    u, J = position_partials(params, t, T_REF)
+    ref = L[:, None] * np.einsum("ni,nik->nk", x, J)
+    ref[:, 0] /= np.cos(params[:, 1])
+    np.testing.assert_allclose(A, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
+    np.testing.assert_allclose(d, L * np.sum(x * u, axis=1) + C, rtol=0, atol=1e-14)
 
 
 def test_rotate_axes_matches_scipy_rotation_and_angles_invert_it():
