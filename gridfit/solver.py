@@ -414,7 +414,7 @@ def solve(
     min_obs_per_star: int = 6,
     exclude_flags: int = 0b011,
     progress: bool = False,
-    chunk_pairs: int = 400_000,
+    chunk_pairs: int = 50_000,
     blas_threads: int | None = 1,
 ) -> GridSolution:
     """Solve the global grid (model §13).
@@ -457,7 +457,8 @@ def solve(
     progress : bool
         Show tqdm progress bars.
     chunk_pairs : int
-        Pair contributions assembled at once (memory: ~250 bytes each).
+        Pair contributions assembled at once (memory: ~400 bytes each); the default keeps a
+        chunk's arrays (~20 MB) near the cache, which is faster than larger chunks.
     blas_threads : int or None
         BLAS threads during the solve (``None``: the library default).  One by default: the
         blocks are small enough that threads gain little, and on a shared machine they can
@@ -857,12 +858,19 @@ def _rhs(pb: _Problem, lin: _Linear):
     return b_s.reshape(-1), border
 
 
-def _assemble(pb: _Problem, lin: _Linear, timings: dict):
-    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
-    t0 = time.perf_counter()
+def _pair_blocks(pb: _Problem, lin: _Linear) -> np.ndarray:
+    """The 5×5 block of the reduced matrix of every co-observed star pair, ``[n_u, 25]``.
+
+    Σ over the tiles that observed both stars of (δ_ij − U_i·U_j) a_i a_jᵀ.  The work is
+    done in a transposed layout (components × contributions), in chunks that stay in cache:
+    the sums over each pair's contributions are then contiguous for ``reduceat``, several
+    times faster than over the rows of a (contributions × 25) array.
+    """
     net = pb.net
-    b_s, border = _rhs(pb, lin)
-    acc = np.empty((len(net.uniq_sa), 25))
+    n_flat = net.n_t * net.n_max
+    a_t = lin.At.reshape(n_flat, 5).T.copy()  # [5, n_t n_max]
+    u_t = lin.U.reshape(n_flat, -1).T.copy()  # [p, n_t n_max]
+    acc = np.empty((25, len(net.uniq_sa)))
     chunks = _chunks(net.group_starts, len(net.pair_t), pb.chunk_pairs)
     for c0, c1, u0, u1 in tqdm(
         chunks,
@@ -872,19 +880,29 @@ def _assemble(pb: _Problem, lin: _Linear, timings: dict):
         leave=False,
     ):
         t, i, j = net.pair_t[c0:c1], net.pair_i[c0:c1], net.pair_j[c0:c1]
-        q = (i == j) - np.einsum("cp,cp->c", lin.U[t, i], lin.U[t, j])
-        ai = lin.At[t, i] * q[:, None]
-        vals = (ai[:, :, None] * lin.At[t, j][:, None, :]).reshape(-1, 25)
-        acc[u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=0)
+        fi, fj = t * net.n_max + i, t * net.n_max + j
+        ui, uj = u_t[:, fi], u_t[:, fj]
+        q = (i == j) - np.sum(ui * uj, axis=0)
+        ai = a_t[:, fi] * q
+        vals = (ai[:, None, :] * a_t[:, fj][None, :, :]).reshape(25, -1)
+        acc[:, u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=1)
+    return acc.T
+
+
+def _assemble(pb: _Problem, lin: _Linear, timings: dict):
+    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
+    t0 = time.perf_counter()
+    net = pb.net
+    b_s, border = _rhs(pb, lin)
+    acc = _pair_blocks(pb, lin)
     sizes = [5 * (s1 - s0) for s0, s1 in net.blocks]
     diag = [np.zeros((s, s)) for s in sizes]
     sub = [np.zeros((sizes[k + 1], sizes[k])) for k in range(len(sizes) - 1)]
+    # Only the lower triangle of the diagonal blocks is filled (pairs s_a >= s_b): the block
+    # Cholesky reads no more, so the blocks are not symmetrised.
     for kind, k, u_idx, flat in net.targets:
         target = diag[k] if kind == "diag" else sub[k]
         target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
-    for k in range(len(diag)):
-        Dk = np.tril(diag[k])
-        diag[k] = Dk + np.tril(Dk, -1).T
     timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
     return diag, sub, b_s, border
 
