@@ -567,6 +567,7 @@ class _Factorised:
     GE: np.ndarray  # [5 n_s, 6] the scaled gauge modes on the patch, added to block 0
     w_obs: np.ndarray  # [n_obs] the weights N was assembled with (1/m)
     border: dict  # the bordered system of the step that made it (formal errors, diagnostics)
+    pairs: np.ndarray  # [n_u, 25] the 5×5 blocks of N per co-observed star pair (diagnostics)
 
 
 @dataclass
@@ -890,7 +891,8 @@ def _pair_blocks(pb: _Problem, lin: _Linear) -> np.ndarray:
 
 
 def _assemble(pb: _Problem, lin: _Linear, timings: dict):
-    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
+    """Blocks of the reduced matrix, its rhs, the border column of the global length, and the
+    pair blocks (:func:`_pair_blocks`) they were scattered from."""
     t0 = time.perf_counter()
     net = pb.net
     b_s, border = _rhs(pb, lin)
@@ -904,7 +906,7 @@ def _assemble(pb: _Problem, lin: _Linear, timings: dict):
         target = diag[k] if kind == "diag" else sub[k]
         target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
     timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
-    return diag, sub, b_s, border
+    return diag, sub, b_s, border, acc
 
 
 def _constraints(pb: _Problem, st: _State):
@@ -986,7 +988,7 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised 
     the iteration has the same fixed point; the matrix only sets how fast it gets there.
     """
     if F is None:
-        diag, sub, b_s, border = _assemble(pb, lin, timings)
+        diag, sub, b_s, border, pairs = _assemble(pb, lin, timings)
         d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
         d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
         scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
@@ -996,7 +998,7 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised 
         fac = _factor(pb, diag, sub, GE)
         del diag, sub
         timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
-        F = _Factorised(fac, lin, scale_cols, GE, pb.w_obs, {})
+        F = _Factorised(fac, lin, scale_cols, GE, pb.w_obs, {}, pairs)
     else:
         t0 = time.perf_counter()
         b_s, border = _rhs(pb, lin)
@@ -1152,7 +1154,7 @@ def _finish(
         timings["formal_errors_s"] = time.perf_counter() - t0
     if diagnostics:
         t0 = time.perf_counter()
-        condition.update(_condition(fac, border, gauge_modes(st.params), net, pb.n_x))
+        condition.update(_condition(fac, border, it.F.pairs, gauge_modes(st.params), net, pb.n_x))
         timings["diagnostics_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     return GridSolution(
@@ -1255,37 +1257,31 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
     return sig_x, sig_t, float(np.sqrt(var_g)) if has_global else float("nan")
 
 
-def _condition(fac, bs, G: np.ndarray, net: _Network, n_x: int) -> dict:
-    """Condition estimate of the constrained star system and gauge-mode Rayleigh quotients."""
+def _condition(fac, bs, pairs: np.ndarray, G: np.ndarray, net: _Network, n_x: int) -> dict:
+    """Condition estimate of the constrained star system and gauge-mode Rayleigh quotients.
+
+    Products with N use the sparse matrix of the co-observed pairs' 5×5 blocks (~2 million
+    numbers at the nominal scale), not the block factor (~30 million): each costs a tenth of
+    the memory traffic.  Products with the constrained inverse solve with the factor.
+    """
     from scipy.sparse.linalg import LinearOperator, eigsh
 
-    ZA, M, Acol = bs["ZA"], bs["M"], bs["Acol"]
+    ZA, M = bs["ZA"], bs["M"]
     Minv = np.linalg.inv(M)
-    n_b = Acol.shape[1]
-    # The factorised matrix is N + G_E G_Eᵀ; the border columns after the gauge hold G_E.
-    GE = Acol[:, n_b - 6 :]
-
-    def n_mul(v):
-        lt = fac.matvec_factor_t(v)
-        return _l_mul(fac, lt) - GE @ (GE.T @ v)
+    N = _sparse_normal(pairs, net)
 
     def c_mul(v):
         return fac.solve(v) - ZA @ (Minv @ (ZA.T @ v))
 
-    # Jacobi scaling by the diagonal of N (from the factor: diag(L Lᵀ) − diag(G_E G_Eᵀ)).
-    dN = np.concatenate([np.sum(D**2, axis=1) for D in fac.diag])
-    dN[fac.offsets[1] :] += (
-        np.concatenate([np.sum(S**2, axis=1) for S in fac.sub]) if fac.sub else 0.0
-    )
-    dN -= np.sum(GE**2, axis=1)
-    s = 1.0 / np.sqrt(dN)
-    opN = LinearOperator((n_x, n_x), matvec=lambda v: s * n_mul(s * v), dtype=np.float64)
+    # Jacobi scaling by the diagonal of N.
+    s = 1.0 / np.sqrt(N.diagonal())
+    opN = LinearOperator((n_x, n_x), matvec=lambda v: s * (N @ (s * v)), dtype=np.float64)
     opC = LinearOperator((n_x, n_x), matvec=lambda v: c_mul(v / s) / s, dtype=np.float64)
     lam_max = float(eigsh(opN, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
     inv_min = float(eigsh(opC, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
     Gs = G / s[:, None]  # in the scaled variables
     Gs /= np.linalg.norm(Gs, axis=0)
-    rq = [float(g @ (s * n_mul(s * g))) / lam_max for g in Gs.T]
+    rq = [float(g @ (s * (N @ (s * g)))) / lam_max for g in Gs.T]
     return {
         "condition_number": lam_max * inv_min,
         "lambda_max_scaled": lam_max,
@@ -1294,13 +1290,25 @@ def _condition(fac, bs, G: np.ndarray, net: _Network, n_x: int) -> dict:
     }
 
 
-def _l_mul(fac: BlockTridiagonalCholesky, y: np.ndarray) -> np.ndarray:
-    """``L y`` for the block lower-bidiagonal factor."""
-    off = fac.offsets
-    out = np.empty_like(y)
-    for k in range(len(fac.diag)):
-        v = fac.diag[k] @ y[off[k] : off[k + 1]]
-        if k > 0:
-            v += fac.sub[k - 1] @ y[off[k - 1] : off[k]]
-        out[off[k] : off[k + 1]] = v
-    return out
+def _sparse_normal(pairs: np.ndarray, net: _Network):
+    """The reduced star matrix N as a sparse CSR matrix ``[5 n_s, 5 n_s]``.
+
+    Parameters
+    ----------
+    pairs : ndarray[n_u, 25]
+        The 5×5 block of every co-observed star pair (s_a ≥ s_b), row-major.
+    net : _Network
+        Its ``uniq_sa``, ``uniq_sb`` name the pairs.
+    """
+    from scipy.sparse import csr_matrix
+
+    comps = np.arange(5)
+    sa, sb = net.uniq_sa, net.uniq_sb
+    rows = (5 * sa[:, None, None] + comps[None, :, None]) + 0 * comps[None, None, :]
+    cols = (5 * sb[:, None, None] + comps[None, None, :]) + 0 * comps[None, :, None]
+    off = sa != sb  # the blocks above the diagonal are the transposes of those below
+    r = np.concatenate([rows.reshape(-1), cols[off].reshape(-1)])
+    c = np.concatenate([cols.reshape(-1), rows[off].reshape(-1)])
+    v = np.concatenate([pairs.reshape(-1), pairs[off].reshape(-1)])
+    n = 5 * net.n_s
+    return csr_matrix((v, (r, c)), shape=(n, n))

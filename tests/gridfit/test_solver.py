@@ -181,6 +181,30 @@ def test_reduced_solve_matches_dense_full_normal_equations(small, dense, option)
         assert sol.global_length_sigma_m == pytest.approx(sd[-1], rel=1e-8)
 
 
+def test_reduced_star_matrix_is_the_dense_schur_complement_of_the_tiles(small, dense):
+    """The pair blocks the solver assembles (and the diagnostics' sparse N built from them)
+    against the dense normal matrix with the tile parameters eliminated by a dense solve."""
+    import gridfit.solver as solver
+
+    delays, _, _, ids, tiles, n_tp = dense("fixed")
+    Aw, _, _, _, _, _ = dense_system(delays, small, "fixed")
+    n_x = 5 * len(ids)
+    full = Aw.T @ Aw
+    nst = full[:n_x, n_x:]
+    schur = full[:n_x, :n_x] - nst @ np.linalg.solve(full[n_x:, n_x:], nst.T)
+    pb = solver._prepare(
+        delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori,
+        baseline_length="fixed", min_obs_per_star=1, exclude_flags=0b011, progress=False,
+        chunk_pairs=1000,
+    )  # fmt: skip
+    st = solver._State(pb.p_ap.copy(), np.zeros((pb.n_t, 2)), np.zeros(pb.n_t), pb.length0.copy())
+    lin = solver._linearise(pb, st)
+    got = solver._sparse_normal(solver._pair_blocks(pb, lin), pb.net).toarray()
+    cols = (5 * np.searchsorted(ids, pb.star_ids)[:, None] + np.arange(5)).reshape(-1)
+    want = schur[np.ix_(cols, cols)]
+    np.testing.assert_allclose(got, want, rtol=0, atol=1e-10 * np.abs(want).max())
+
+
 def test_rank_deficiency_is_exactly_six_and_spans_rotation_and_spin(small):
     delays, _ = synthetic_delays(small.obs_true, small.catalog_true, small.t_ref_s, SIGMA_M, 12)
     Aw, _, H, ids, tiles, _ = dense_system(delays, small)
