@@ -344,7 +344,12 @@ def _build_network(
     key = sa * n_s + sb
     order = np.argsort(key, kind="stable")
     pt, pi, pj, key = pt[order], pi[order], pj[order], key[order]
-    uniq, group_starts, uid = np.unique(key, return_index=True, return_inverse=True)
+    # The keys are sorted: the unique pairs start where the key changes (np.unique would sort
+    # them again).
+    new_pair = np.concatenate([[True], key[1:] != key[:-1]])
+    group_starts = np.flatnonzero(new_pair)
+    uid = np.cumsum(new_pair) - 1
+    uniq = key[group_starts]
     usa, usb = uniq // n_s, uniq % n_s
     ka, kb = blk[usa], blk[usb]
     if np.any((ka - kb > 1) | (ka < kb)):
@@ -882,10 +887,9 @@ def _pair_blocks(pb: _Problem, lin: _Linear) -> np.ndarray:
     ):
         t, i, j = net.pair_t[c0:c1], net.pair_i[c0:c1], net.pair_j[c0:c1]
         fi, fj = t * net.n_max + i, t * net.n_max + j
-        ui, uj = u_t[:, fi], u_t[:, fj]
-        q = (i == j) - np.sum(ui * uj, axis=0)
-        ai = a_t[:, fi] * q
-        vals = (ai[:, None, :] * a_t[:, fj][None, :, :]).reshape(25, -1)
+        q = (i == j) - np.einsum("pn,pn->n", np.take(u_t, fi, axis=1), np.take(u_t, fj, axis=1))
+        ai = np.take(a_t, fi, axis=1) * q
+        vals = (ai[:, None, :] * np.take(a_t, fj, axis=1)[None, :, :]).reshape(25, -1)
         acc[:, u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=1)
     return acc.T
 
@@ -956,9 +960,11 @@ def _bordered_solve(pb: _Problem, fac, b_s, border, Gs, GE, cs):
     # A = [n_sg, G, G_E]: x = Z (b + A v), v = (−δg, −λ, μ) with λ the multipliers and
     # μ = G_Eᵀx; the conditions n_gsᵀx + n_gg δg = b_g, Gᵀx = c and G_Eᵀx = μ give
     # (AᵀZA − E) v = (b_g, c, 0) − AᵀZb with E = diag(n_gg, 0₆, I₆).
-    ZA = fac.solve(Acol)
-    Zb = fac.solve(b_s)
+    # One solve for the border columns and the right-hand side: the solve is bound by reading
+    # the factor, so the extra column is free.
     n_b = Acol.shape[1]
+    sol = fac.solve(np.column_stack([Acol, b_s]))
+    ZA, Zb = sol[:, :n_b], sol[:, n_b]
     E = np.zeros((n_b, n_b))
     rhs = np.zeros(n_b)
     o = 0
@@ -1237,15 +1243,7 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
     Rinv = np.linalg.inv(lin.R)
     var_t = np.sum(Rinv**2, axis=2)  # diag((TᵀT)⁻¹)
     V = np.einsum("tpq,tiq->tpi", Rinv, lin.U)  # R⁻¹Uᵀ, [n_t, p, n_max]
-    n_p = len(net.pair_t)
-    for c0 in range(0, n_p, 400_000):
-        sl = slice(c0, c0 + 400_000)
-        t, i, j = net.pair_t[sl], net.pair_i[sl], net.pair_j[sl]
-        C = Cu[net.pair_uid[sl]].reshape(-1, 5, 5)
-        cij = np.einsum("ck,ckl,cl->c", lin.At[t, i], C, lin.At[t, j])
-        wgt = np.where(i == j, 1.0, 2.0) * cij
-        for p in range(n_tp):
-            var_t[:, p] += np.bincount(t, wgt * V[t, p, i] * V[t, p, j], minlength=net.n_t)
+    var_t[:, :n_tp] += _tile_pair_sums(Cu, V, lin, net, n_tp)
     if has_global:
         hg = np.einsum("tpi,ti->tp", V, lin.gt)
         valid = net.slots < len(net.star_obs)
@@ -1255,6 +1253,45 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
         var_t[:, :n_tp] += 2.0 * cross * hg + hg**2 * var_g
     sig_t = np.sqrt(np.maximum(var_t, 0.0))
     return sig_x, sig_t, float(np.sqrt(var_g)) if has_global else float("nan")
+
+
+def _tile_pair_sums(Cu: np.ndarray, V: np.ndarray, lin: _Linear, net: _Network, n_tp: int):
+    """Σ_ij V_pi V_pj a_iᵀ C_{s_i s_j} a_j per tile and tile parameter, ``[n_t, n_tp]``.
+
+    Parameters
+    ----------
+    Cu : ndarray[n_u, 25]
+        Constrained covariance block of every co-observed star pair (rad², row-major 5×5).
+    V : ndarray[n_t, n_tp, n_max]
+        R⁻¹Uᵀ of each tile.
+    lin : _Linear
+        Its whitened star partials ``At``.
+    net : _Network
+        The pair contributions (t, i, j), sorted by pair.
+
+    Notes
+    -----
+    In the transposed layout (components × contributions) of :func:`_pair_blocks`, in
+    cache-sized chunks, as a_iᵀ (C a_j): two small contractions over contiguous rows, not a
+    three-operand einsum over a (contributions × 25) gather.
+    """
+    n_flat = net.n_t * net.n_max
+    a_t = lin.At.reshape(n_flat, 5).T.copy()  # [5, n_t n_max]
+    v_t = V.transpose(1, 0, 2).reshape(n_tp, n_flat)  # [p, n_t n_max]
+    c_t = Cu.T.copy()  # [25, n_u]
+    out = np.zeros((net.n_t, n_tp))
+    size = 50_000
+    for c0 in range(0, len(net.pair_t), size):
+        t, i, j = net.pair_t[c0 : c0 + size], net.pair_i[c0 : c0 + size], net.pair_j[c0 : c0 + size]
+        fi, fj = t * net.n_max + i, t * net.n_max + j
+        cu = np.take(c_t, net.pair_uid[c0 : c0 + size], axis=1).reshape(5, 5, -1)
+        y = np.einsum("kln,ln->kn", cu, np.take(a_t, fj, axis=1))  # C a_j
+        cij = np.einsum("kn,kn->n", np.take(a_t, fi, axis=1), y)
+        cij *= np.where(i == j, 1.0, 2.0)  # the pairs are i >= j: the others by symmetry
+        vi, vj = np.take(v_t, fi, axis=1), np.take(v_t, fj, axis=1)
+        for p in range(n_tp):
+            out[:, p] += np.bincount(t, cij * vi[p] * vj[p], minlength=net.n_t)
+    return out
 
 
 def _condition(fac, bs, pairs: np.ndarray, G: np.ndarray, net: _Network, n_x: int) -> dict:
