@@ -304,12 +304,11 @@ def _build_network(
     slots[tile_obs, slot_obs] = np.arange(n_obs)
 
     # Co-observation graph: stars i, j linked when a tile observed both.
-    si = np.where(slots < n_obs, np.append(star_obs0, -1)[slots], -1)
-    valid = si >= 0
-    a = np.broadcast_to(si[:, :, None], (n_t, n_max, n_max))
-    b = np.broadcast_to(si[:, None, :], (n_t, n_max, n_max))
-    m = (a >= 0) & (b >= 0)
-    adj = coo_matrix((np.ones(int(m.sum())), (a[m], b[m])), shape=(n_s, n_s)).tocsr()
+    # As B Bᵀ of the star × tile incidence B: the same links as listing every pair of every
+    # tile, from a sparse product instead of (n_t, n_max, n_max) temporaries.
+    valid = slots < n_obs
+    inc = coo_matrix((np.ones(n_obs), (star_obs0, tile_obs)), shape=(n_s, n_t)).tocsr()
+    adj = (inc @ inc.T).tocsr()
     n_comp, labels = connected_components(adj, directed=False)
     if n_comp > 1:
         sizes = np.bincount(labels)
