@@ -64,7 +64,8 @@ class BlockTridiagonalCholesky:
         sub : list of ndarray[b_{k+1}, b_k]
             Sub-diagonal blocks N_{k+1,k} (length K − 1).
         overwrite : bool
-            Reuse the input arrays for the factor (saves memory).
+            Reuse the input arrays for the factor, or release them from the lists as soon as
+            they are used (saves memory).
 
         Raises
         ------
@@ -78,6 +79,7 @@ class BlockTridiagonalCholesky:
             raise ValueError(f"{K} diagonal blocks need {K - 1} sub-diagonal blocks")
         Ld: list = []
         Ls: list = []
+        starts: list = []  # first nonzero column of each sub-diagonal block
         for k in range(K):
             # LAPACK/BLAS on the Fortran-order views (the transposes) of the C-order blocks, so
             # that no call copies its operands: the lower triangle of a C-order block is the
@@ -85,8 +87,9 @@ class BlockTridiagonalCholesky:
             S = (diag[k] if overwrite else diag[k].copy()).T
             if k > 0:
                 # S −= L_{k,k−1} L_{k,k−1}ᵀ on the triangle potrf reads: dsyrk, half the flops
-                # of the full product.
-                S = dsyrk(-1.0, Ls[k - 1].T, beta=1.0, c=S, trans=1, lower=0, overwrite_c=1)
+                # of the full product, over the columns of L_{k,k−1} that are not zero.
+                Xt = Ls[k - 1][:, starts[k - 1] :].T
+                S = dsyrk(-1.0, Xt, beta=1.0, c=S, trans=1, lower=0, overwrite_c=1)
             U, info = dpotrf(S, lower=0, clean=1, overwrite_a=1)  # S = Uᵀ U, U = L_kkᵀ
             if info != 0:
                 # LAPACK reports the order of the leading minor that failed.
@@ -97,9 +100,18 @@ class BlockTridiagonalCholesky:
                 )
             Ld.append(U.T)
             if k < K - 1:
-                # L_{k+1,k} = N_{k+1,k} L_kkᵀ⁻¹, i.e. L_{k+1,k}ᵀ = U⁻ᵀ N_{k+1,k}ᵀ (dtrsm).
-                B = sub[k].T if overwrite else sub[k].T.copy(order="F")
-                X = dtrsm(1.0, U, B, side=0, lower=0, trans_a=1, overwrite_b=1)
+                # L_{k+1,k} = N_{k+1,k} L_kkᵀ⁻¹, i.e. L_{k+1,k}ᵀ = U⁻ᵀ N_{k+1,k}ᵀ (dtrsm).  The
+                # columns of N_{k+1,k} before its first nonzero one stay zero in L_{k+1,k}
+                # (U⁻ᵀ is lower triangular), so only the trailing triangle of U takes part:
+                # an ordering that puts a block's stars coupled to the next block last saves
+                # that much of the solve and of the next block's update.
+                c = _first_nonzero_column(sub[k])
+                starts.append(c)
+                X = np.zeros((sizes[k], sizes[k + 1]), order="F")
+                if c < sizes[k]:
+                    X[c:] = dtrsm(1.0, U[c:, c:], sub[k][:, c:].T, side=0, lower=0, trans_a=1)
+                if overwrite:
+                    sub[k] = None  # the caller gave the input up: release it now
                 Ls.append(X.T)
         return cls(sizes, offsets, Ld, Ls)
 
@@ -220,3 +232,9 @@ def _add_lower_product(C: np.ndarray, A: np.ndarray, B: np.ndarray, panel: int =
     for c0 in range(0, n, panel):
         c1 = min(c0 + panel, n)
         C[c0:, c0:c1] += A[:, c0:].T @ B[:, c0:c1]
+
+
+def _first_nonzero_column(B: np.ndarray) -> int:
+    """Index of the first column of ``B`` with a nonzero entry (``B.shape[1]`` if none)."""
+    nz = np.flatnonzero(np.any(B != 0.0, axis=0))
+    return int(nz[0]) if len(nz) else B.shape[1]

@@ -323,7 +323,10 @@ def _build_network(
     levels = _pseudo_peripheral_levels(adj) if n_s > 1 else np.zeros(1, dtype=np.int64)
     block_of_level = _merge_levels(np.bincount(levels), min_block_stars)
     blk_old = block_of_level[levels]
-    perm = np.lexsort((np.arange(n_s), levels, blk_old))  # perm[new] = old
+    # Inside each block, the stars coupled to the next block go last: the columns of the
+    # others are zero in the sub-diagonal block, which the block Cholesky then skips.
+    reaches_next = np.maximum.reduceat(blk_old[adj.indices], adj.indptr[:-1]) > blk_old
+    perm = np.lexsort((np.arange(n_s), levels, reaches_next, blk_old))  # perm[new] = old
     inv = np.empty(n_s, dtype=np.int64)
     inv[perm] = np.arange(n_s)
     star_obs = inv[star_obs0]

@@ -66,6 +66,35 @@ def test_large_blocks_match_the_dense_inverse_and_cholesky():
                                    rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
 
 
+def test_sub_blocks_with_leading_zero_columns_match_the_dense_inverse_and_cholesky():
+    """The factor skips the leading zero columns of the sub-diagonal blocks (stars not coupled
+    to the next block ordered first); the result is the same factor and inverse."""
+    N, _, _, off = _random_block_tridiagonal([40, 300, 35, 60], seed=5)
+    for k, c in enumerate([25, 290, 35]):  # block 2 is not coupled to block 3 at all
+        N[off[k + 1] : off[k + 2], off[k] : off[k] + c] = 0.0
+        N[off[k] : off[k] + c, off[k + 1] : off[k + 2]] = 0.0
+    N += (1.0 - min(np.linalg.eigvalsh(N).min(), 0.0)) * np.eye(len(N))
+    diag = [N[off[k] : off[k + 1], off[k] : off[k + 1]].copy() for k in range(4)]
+    sub = [N[off[k + 1] : off[k + 2], off[k] : off[k + 1]].copy() for k in range(3)]
+    fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+    L = np.zeros_like(N)
+    for k in range(4):
+        L[off[k] : off[k + 1], off[k] : off[k + 1]] = fac.diag[k]
+        if k < 3:
+            L[off[k + 1] : off[k + 2], off[k] : off[k + 1]] = fac.sub[k]
+    np.testing.assert_allclose(L, np.linalg.cholesky(N), rtol=0, atol=1e-12 * np.sqrt(N.max()))
+    Zd, Zs = fac.selected_inverse()
+    Z = np.linalg.inv(N)
+    for k in range(4):
+        np.testing.assert_allclose(Zd[k], Z[off[k] : off[k + 1], off[k] : off[k + 1]],
+                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
+    for k in range(3):
+        np.testing.assert_allclose(Zs[k], Z[off[k + 1] : off[k + 2], off[k] : off[k + 1]],
+                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
+    b = np.sin(np.arange(len(N)))
+    np.testing.assert_allclose(fac.solve(b), np.linalg.solve(N, b), rtol=1e-10)
+
+
 def test_not_positive_definite_names_the_row():
     N, diag, sub, off = _random_block_tridiagonal([6, 8, 5], seed=4)
     diag[1][3, 3] = -1.0  # the leading minor of order 4 of block 1 fails
