@@ -26,7 +26,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from fullsim.mission.sky import YEAR_S, position_partials
+from fullsim.mission.sky import YEAR_S
 
 __all__ = [
     "orthonormal_axes",
@@ -174,8 +174,8 @@ def model_delays(
     length_m, offset_m : ndarray[n]
         Baseline length and delay offset of each observation's tile.
     """
-    u, _ = position_partials(params_obs, t_s, t_ref_s, partials=False)
-    return length_m * np.sum(x * u, axis=-1) + offset_m
+    u, _ = _star_partials_along(params_obs, t_s, t_ref_s, None)
+    return length_m * np.einsum("ni,ni->n", x, u) + offset_m
 
 
 def model_and_partials(
@@ -226,8 +226,8 @@ def model_and_partials(
 
 
 def _star_partials_along(
-    params: np.ndarray, t_s: np.ndarray, t_ref_s: float, x: np.ndarray
-) -> tuple[np.ndarray, np.ndarray]:
+    params: np.ndarray, t_s: np.ndarray, t_ref_s: float, x: np.ndarray | None
+) -> tuple[np.ndarray, np.ndarray | None]:
     """The position of date and x̂ᵀ ∂u/∂(δλ*, δβ, δμ_λ*, δμ_β, δϖ), one row per observation.
 
     The same model and derivatives as :func:`fullsim.mission.sky.position_partials` (see its
@@ -243,16 +243,16 @@ def _star_partials_along(
         Observation times, seconds from mission start.
     t_ref_s : float
         Catalog reference epoch, seconds.
-    x : ndarray[n, 3]
-        Unit vector to project on (the tile's baseline direction).
+    x : ndarray[n, 3] or None
+        Unit vector to project on (the tile's baseline direction); None: positions only.
 
     Returns
     -------
     u : ndarray[n, 3]
         Unit vectors of date.
-    a : ndarray[n, 5]
+    a : ndarray[n, 5] or None
         x̂ᵀ ∂u/∂p per rad (per rad/yr for the proper motions), the first column per radian of
-        δλ* = δλ cos β.
+        δλ* = δλ cos β; None without ``x``.
     """
     lon, lat, pml, pmb, plx = (np.ascontiguousarray(params[:, i]) for i in range(5))
     cl, sl, cb, sb = np.cos(lon), np.sin(lon), np.cos(lat), np.sin(lat)
@@ -271,6 +271,8 @@ def _star_partials_along(
     u = np.empty((len(lon), 3))
     for i in range(3):
         u[:, i] = v[i] * inv_norm
+    if x is None:
+        return u, None
     xs = [np.ascontiguousarray(x[:, i]) for i in range(3)]
     xu = xs[0] * u[:, 0] + xs[1] * u[:, 1] + xs[2] * u[:, 2]
     xp = [xs[i] - xu * u[:, i] for i in range(3)]  # x̂_⊥

@@ -615,10 +615,11 @@ def _solve(
     timings["setup_s"] = time.perf_counter() - t_start
     st = _State(pb.p_ap.copy(), np.zeros((pb.n_t, 2)), np.zeros(pb.n_t), pb.length0.copy())
     it = _iterate(pb, st, max_iterations, tolerance_uas, timings)
-    chi2_formal = _chi2_reduced(pb, st)
+    resid = _residuals(pb, st)  # of the converged state, read by both below
+    chi2_formal = _chi2_reduced(pb, resid)
     eps_m = 0.0
     if excess_noise and it.status == 0:
-        eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings)
+        eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid)
     stale = it.F is not None and it.F.w_obs is not pb.w_obs  # weights changed since
     if (it.status == 0 or stale) and (formal_errors or diagnostics):
         # The formal errors are those of the converged state and the final weights: one
@@ -646,11 +647,12 @@ def _dof(pb: _Problem) -> int:
     return int(pb.n_obs - (5 * pb.n_s + pb.n_tp * pb.n_t + int(pb.has_global)) + 6)
 
 
-def _chi2_reduced(pb: _Problem, st: _State) -> float:
-    """χ²/dof of the current state with the weights of the delay file (1/σ²)."""
+def _chi2_reduced(pb: _Problem, resid: np.ndarray) -> float:
+    """χ²/dof of residuals ``resid`` (m, :func:`_residuals`) with the weights of the delay
+    file (1/σ²)."""
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
-    return float(np.sum((_residuals(pb, st) / sigma) ** 2) / dof) if dof > 0 else float("nan")
+    return float(np.sum((resid / sigma) ** 2) / dof) if dof > 0 else float("nan")
 
 
 def excess_noise_m(resid_m: np.ndarray, sigma_m: np.ndarray, dof: int) -> float:
@@ -683,20 +685,23 @@ def excess_noise_m(resid_m: np.ndarray, sigma_m: np.ndarray, dof: int) -> float:
     return float(np.sqrt(0.5 * (lo + hi)))
 
 
-def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings):
+def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid):
     """Alternate the excess-noise estimate and the weighted solution until ε settles.
 
     The residuals of a converged solution give ε; the solution is iterated again with weights
     1/(σ² + ε²) from where it stands (a change of weights moves it little, so one or two
     Gauss–Newton steps converge), and the cycle repeats until ε changes by < 1e-4 relative.
+    ``resid`` are the residuals of the converged state ``st`` (m).
     """
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
-    if excess_noise_m(_residuals(pb, st), sigma, dof) == 0.0:
+    new = excess_noise_m(resid, sigma, dof)
+    if new == 0.0:
         return 0.0, it  # χ² ≤ dof already: the weights and the factorisation stand
     eps = 0.0
-    for _ in range(8):
-        new = excess_noise_m(_residuals(pb, st), sigma, dof)
+    for cycle in range(8):
+        if cycle > 0:  # the first estimate is that of the residuals given
+            new = excess_noise_m(_residuals(pb, st), sigma, dof)
         settled = abs(new - eps) <= 1e-4 * max(new, 1e-300)
         eps = new
         pb.w_obs = 1.0 / np.sqrt(sigma**2 + eps**2)

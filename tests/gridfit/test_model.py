@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 from scipy.spatial.transform import Rotation
 
-from fullsim.mission.sky import MAS_RAD, position_partials, unit_vector
+from fullsim.mission.sky import MAS_RAD, position_of_date, position_partials, unit_vector
 from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
 from gridfit.model import (
     apply_star_update,
@@ -98,6 +98,16 @@ def test_star_partials_equal_the_baseline_times_the_position_jacobian():
     ref[:, 0] /= np.cos(params[:, 1])
     np.testing.assert_allclose(A, ref, rtol=0, atol=1e-13 * np.abs(ref).max())
     np.testing.assert_allclose(d, L * np.sum(x * u, axis=1) + C, rtol=0, atol=1e-14)
+
+
+def test_model_delays_equal_the_baseline_times_the_position_of_date():
+    """The grid fit's own position computation against fullsim's position_of_date."""
+    params, t, x0, y0, z0, rot, L, C = random_case(2000, seed=4, rot_scale=0.05)
+    params[:10, 1] = np.linspace(-1.0, 1.0, 10) * (0.5 * np.pi - 1e-3)
+    params[10:20, 4] = 0.5 * np.pi / 180.0
+    x = rotate_axes(x0, y0, z0, rot[:, 0], rot[:, 1])[0]
+    want = L * np.sum(x * position_of_date(params, t, T_REF), axis=1) + C
+    np.testing.assert_allclose(model_delays(params, t, T_REF, x, L, C), want, rtol=0, atol=1e-14)
 
 
 def test_rotate_axes_matches_scipy_rotation_and_angles_invert_it():
