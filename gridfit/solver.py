@@ -13,7 +13,9 @@ Method:
    projecting its rows on the orthogonal complement of its tile columns (batched QR over all
    tiles, padded to the largest tile): the reduced normal matrix is Σ_t Aᵀ(I − P_t)A.
 3. The reduced star system is block-tridiagonal in breadth-first levels of the co-observation
-   graph (:mod:`gridfit.blocks`) and is factorised exactly by blocks.
+   graph (:mod:`gridfit.blocks`) and is factorised exactly by blocks.  Inside a block the
+   stars coupled to the next block come last, so the leading columns of each sub-diagonal
+   block are zero and the factorisation skips them.
 4. The six-fold gauge freedom (a rigid rotation of the frame and a uniform spin) is fixed by
    six hard constraints of no net rotation and no net spin relative to the a-priori catalog,
    solved exactly as a bordered (Lagrange) system.  The matrix factorised is N + G_E G_Eᵀ with
