@@ -874,12 +874,27 @@ def _rhs(pb: _Problem, lin: _Linear):
 
 
 def _pair_blocks(pb: _Problem, lin: _Linear) -> np.ndarray:
-    """The 5×5 block of the reduced matrix of every co-observed star pair, ``[n_u, 25]``.
+    """The 5×5 block of the reduced matrix of every co-observed star pair.
 
-    Σ over the tiles that observed both stars of (δ_ij − U_i·U_j) a_i a_jᵀ.  The work is
-    done in a transposed layout (components × contributions), in chunks that stay in cache:
-    the sums over each pair's contributions are then contiguous for ``reduceat``, several
-    times faster than over the rows of a (contributions × 25) array.
+    Parameters
+    ----------
+    pb : _Problem
+        Its network's pair contributions (t, i, j), sorted by pair, and ``chunk_pairs``.
+    lin : _Linear
+        The whitened star partials ``At`` [n_t, n_max, 5] (1/rad) and the tiles' orthonormal
+        bases ``U`` [n_t, n_max, p].
+
+    Returns
+    -------
+    ndarray[n_u, 25]
+        Σ over the tiles that observed both stars of (δ_ij − U_i·U_j) a_i a_jᵀ, row-major,
+        for the pairs ``net.uniq_sa >= net.uniq_sb`` (1/rad², per yr for proper motions).
+
+    Notes
+    -----
+    The work is done in a transposed layout (components × contributions), in chunks that
+    stay in cache: the sums over each pair's contributions are then contiguous for
+    ``reduceat``, several times faster than over the rows of a (contributions × 25) array.
     """
     net = pb.net
     n_flat = net.n_t * net.n_max
