@@ -17,7 +17,7 @@ from __future__ import annotations
 import numpy as np
 import pandas as pd
 
-from fullsim.mission.rng import stream
+from fullsim.mission.rng import streams
 from fullsim.mission.sky import ARCSEC_RAD, catalog_params, position_of_date
 from gridfit.model import orthonormal_axes, rotate_axes
 
@@ -59,7 +59,7 @@ def plant_tiles(
     """
     tiles = _tile_rows(schedule)
     ids = tiles["tile_id"].to_numpy(np.int64)
-    draws = np.array([stream(seed, "gridfit.synthetic", int(t)).normal(size=4) for t in ids])
+    draws = np.array([g.normal(size=4) for g in streams(seed, "gridfit.synthetic", ids)])
     return _planted(tiles, draws.reshape(len(ids), 4), rot_sigma_arcsec, offset_sigma_m,
                     length_sigma_m, global_length_offset_m)  # fmt: skip
 
@@ -108,8 +108,8 @@ def _tile_draws(seed: int, tile_id: np.ndarray) -> tuple[np.ndarray, np.ndarray]
     stops = np.concatenate([bounds, [len(tile_id)]])
     draws = np.empty((len(starts), 4))
     noise = np.empty(len(tile_id))
-    for k, (a, b) in enumerate(zip(starts, stops, strict=True)):
-        g = stream(seed, "gridfit.synthetic", int(tile_id[a]))
+    gens = streams(seed, "gridfit.synthetic", tile_id[starts])
+    for k, (a, b, g) in enumerate(zip(starts, stops, gens, strict=True)):
         draws[k] = g.normal(size=4)  # the tile's planted draws come first in its stream
         noise[a:b] = g.normal(size=b - a)
     return draws, noise

@@ -9,10 +9,11 @@ purpose name and integer keys (tile id, observation id, ...).  Out: ``numpy.rand
 from __future__ import annotations
 
 import zlib
+from collections.abc import Iterator
 
 import numpy as np
 
-__all__ = ["purpose_code", "stream", "seed_sequence"]
+__all__ = ["purpose_code", "stream", "seed_sequence", "streams"]
 
 
 def purpose_code(purpose: str) -> int:
@@ -40,3 +41,100 @@ def stream(seed: int, purpose: str, *keys: int) -> np.random.Generator:
         Further keys, e.g. tile id and observation id.
     """
     return np.random.Generator(np.random.PCG64DXSM(seed_sequence(seed, purpose, *keys)))
+
+
+# numpy's SeedSequence hash constants (numpy/random/bit_generator.pyx) and PCG64's 128-bit LCG
+# multiplier (numpy/random/src/pcg64/pcg64.h), for :func:`streams`.
+_INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
+_MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
+_PCG_MULT = (2549297995355413924 << 64) + 4865540595714422341
+_MASK128 = (1 << 128) - 1
+
+
+def _seed_words(seed: int, code: int, keys: np.ndarray) -> np.ndarray:
+    """``seed_sequence(seed, purpose, key).generate_state(4, uint64)`` for many keys at once.
+
+    numpy's SeedSequence algorithm (entropy padded to the pool of four words, then the spawn
+    key words), vectorised over the keys; valid for a seed and keys in [0, 2³²), one 32-bit
+    word each.  Returns ``[len(keys), 4]`` uint64.
+    """
+    u32 = np.uint32
+    n = len(keys)
+    entropy = [np.full(n, seed, u32)] + [np.zeros(n, u32)] * 3
+    entropy += [np.full(n, code, u32), keys.astype(u32)]
+    hash_a = _INIT_A
+
+    def hashmix(v):
+        nonlocal hash_a
+        v = v ^ u32(hash_a)
+        hash_a = (hash_a * _MULT_A) & 0xFFFFFFFF
+        v = v * u32(hash_a)
+        return v ^ (v >> u32(16))
+
+    def mix(x, y):
+        r = u32(_MIX_L) * x - u32(_MIX_R) * y
+        return r ^ (r >> u32(16))
+
+    pool = [hashmix(entropy[i]) for i in range(4)]
+    for src in range(4):
+        for dst in range(4):
+            if src != dst:
+                pool[dst] = mix(pool[dst], hashmix(pool[src]))
+    for src in range(4, len(entropy)):
+        for dst in range(4):
+            pool[dst] = mix(pool[dst], hashmix(entropy[src]))
+    hash_b = _INIT_B
+    words = []
+    for i in range(8):
+        v = pool[i % 4] ^ u32(hash_b)
+        hash_b = (hash_b * _MULT_B) & 0xFFFFFFFF
+        v = v * u32(hash_b)
+        words.append(v ^ (v >> u32(16)))
+    little = np.ascontiguousarray(np.stack(words, axis=1).astype("<u4"))
+    return little.view("<u8").astype(np.uint64)
+
+
+def streams(seed: int, purpose: str, keys) -> Iterator[np.random.Generator]:
+    """The streams ``stream(seed, purpose, key)`` of many keys, one after another.
+
+    The same numbers as :func:`stream` key by key, several times faster for many keys: the
+    seed sequences are hashed for all keys at once and one generator is re-seeded per key
+    (PCG64DXSM's seeding: two LCG steps from the sequence's four words).
+
+    Parameters
+    ----------
+    seed : int
+        The run seed.
+    purpose : str
+        What the numbers are for.
+    keys : sequence of int
+        One further key per stream.
+
+    Yields
+    ------
+    numpy.random.Generator
+        The stream of each key in turn.  It is the same object re-seeded for every key: draw
+        from it before taking the next.  (Seeds or keys outside [0, 2³²) are served by
+        :func:`stream`, one new generator per key.)
+    """
+    keys = np.asarray(keys, dtype=np.int64)
+    if len(keys) == 0:
+        return
+    if not (0 <= int(seed) < 2**32 and keys.min() >= 0 and keys.max() < 2**32):
+        for k in keys:
+            yield stream(seed, purpose, int(k))
+        return
+    words = _seed_words(int(seed), purpose_code(purpose), keys)
+    bit_gen = np.random.PCG64DXSM()
+    gen = np.random.Generator(bit_gen)
+    for w in words.tolist():
+        initstate = (w[0] << 64) | w[1]
+        inc = (((w[2] << 64) | w[3]) << 1 | 1) & _MASK128
+        state = ((inc + initstate) * _PCG_MULT + inc) & _MASK128
+        bit_gen.state = {
+            "bit_generator": "PCG64DXSM",
+            "state": {"state": state, "inc": inc},
+            "has_uint32": 0,
+            "uinteger": 0,
+        }
+        yield gen
