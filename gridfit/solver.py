@@ -13,7 +13,9 @@ Method:
    projecting its rows on the orthogonal complement of its tile columns (batched QR over all
    tiles, padded to the largest tile): the reduced normal matrix is Σ_t Aᵀ(I − P_t)A.
 3. The reduced star system is block-tridiagonal in breadth-first levels of the co-observation
-   graph (:mod:`gridfit.blocks`) and is factorised exactly by blocks.
+   graph (:mod:`gridfit.blocks`) and is factorised exactly by blocks.  Inside a block the
+   stars coupled to the next block come last, so the leading columns of each sub-diagonal
+   block are zero and the factorisation skips them.
 4. The six-fold gauge freedom (a rigid rotation of the frame and a uniform spin) is fixed by
    six hard constraints of no net rotation and no net spin relative to the a-priori catalog,
    solved exactly as a bordered (Lagrange) system.  The matrix factorised is N + G_E G_Eᵀ with
@@ -304,12 +306,11 @@ def _build_network(
     slots[tile_obs, slot_obs] = np.arange(n_obs)
 
     # Co-observation graph: stars i, j linked when a tile observed both.
-    si = np.where(slots < n_obs, np.append(star_obs0, -1)[slots], -1)
-    valid = si >= 0
-    a = np.broadcast_to(si[:, :, None], (n_t, n_max, n_max))
-    b = np.broadcast_to(si[:, None, :], (n_t, n_max, n_max))
-    m = (a >= 0) & (b >= 0)
-    adj = coo_matrix((np.ones(int(m.sum())), (a[m], b[m])), shape=(n_s, n_s)).tocsr()
+    # As B Bᵀ of the star × tile incidence B: the same links as listing every pair of every
+    # tile, from a sparse product instead of (n_t, n_max, n_max) temporaries.
+    valid = slots < n_obs
+    inc = coo_matrix((np.ones(n_obs), (star_obs0, tile_obs)), shape=(n_s, n_t)).tocsr()
+    adj = (inc @ inc.T).tocsr()
     n_comp, labels = connected_components(adj, directed=False)
     if n_comp > 1:
         sizes = np.bincount(labels)
@@ -324,7 +325,10 @@ def _build_network(
     levels = _pseudo_peripheral_levels(adj) if n_s > 1 else np.zeros(1, dtype=np.int64)
     block_of_level = _merge_levels(np.bincount(levels), min_block_stars)
     blk_old = block_of_level[levels]
-    perm = np.lexsort((np.arange(n_s), levels, blk_old))  # perm[new] = old
+    # Inside each block, the stars coupled to the next block go last: the columns of the
+    # others are zero in the sub-diagonal block, which the block Cholesky then skips.
+    reaches_next = np.maximum.reduceat(blk_old[adj.indices], adj.indptr[:-1]) > blk_old
+    perm = np.lexsort((np.arange(n_s), levels, reaches_next, blk_old))  # perm[new] = old
     inv = np.empty(n_s, dtype=np.int64)
     inv[perm] = np.arange(n_s)
     star_obs = inv[star_obs0]
@@ -344,7 +348,12 @@ def _build_network(
     key = sa * n_s + sb
     order = np.argsort(key, kind="stable")
     pt, pi, pj, key = pt[order], pi[order], pj[order], key[order]
-    uniq, group_starts, uid = np.unique(key, return_index=True, return_inverse=True)
+    # The keys are sorted: the unique pairs start where the key changes (np.unique would sort
+    # them again).
+    new_pair = np.concatenate([[True], key[1:] != key[:-1]])
+    group_starts = np.flatnonzero(new_pair)
+    uid = np.cumsum(new_pair) - 1
+    uniq = key[group_starts]
     usa, usb = uniq // n_s, uniq % n_s
     ka, kb = blk[usa], blk[usb]
     if np.any((ka - kb > 1) | (ka < kb)):
@@ -414,7 +423,7 @@ def solve(
     min_obs_per_star: int = 6,
     exclude_flags: int = 0b011,
     progress: bool = False,
-    chunk_pairs: int = 400_000,
+    chunk_pairs: int = 50_000,
     blas_threads: int | None = 1,
 ) -> GridSolution:
     """Solve the global grid (model §13).
@@ -457,7 +466,8 @@ def solve(
     progress : bool
         Show tqdm progress bars.
     chunk_pairs : int
-        Pair contributions assembled at once (memory: ~250 bytes each).
+        Pair contributions assembled at once (memory: ~400 bytes each); the default keeps a
+        chunk's arrays (~20 MB) near the cache, which is faster than larger chunks.
     blas_threads : int or None
         BLAS threads during the solve (``None``: the library default).  One by default: the
         blocks are small enough that threads gain little, and on a shared machine they can
@@ -566,6 +576,7 @@ class _Factorised:
     GE: np.ndarray  # [5 n_s, 6] the scaled gauge modes on the patch, added to block 0
     w_obs: np.ndarray  # [n_obs] the weights N was assembled with (1/m)
     border: dict  # the bordered system of the step that made it (formal errors, diagnostics)
+    pairs: np.ndarray  # [n_u, 25] the 5×5 blocks of N per co-observed star pair (diagnostics)
 
 
 @dataclass
@@ -606,10 +617,11 @@ def _solve(
     timings["setup_s"] = time.perf_counter() - t_start
     st = _State(pb.p_ap.copy(), np.zeros((pb.n_t, 2)), np.zeros(pb.n_t), pb.length0.copy())
     it = _iterate(pb, st, max_iterations, tolerance_uas, timings)
-    chi2_formal = _chi2_reduced(pb, st)
+    resid = _residuals(pb, st)  # of the converged state, read by both below
+    chi2_formal = _chi2_reduced(pb, resid)
     eps_m = 0.0
     if excess_noise and it.status == 0:
-        eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings)
+        eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid)
     stale = it.F is not None and it.F.w_obs is not pb.w_obs  # weights changed since
     if (it.status == 0 or stale) and (formal_errors or diagnostics):
         # The formal errors are those of the converged state and the final weights: one
@@ -637,11 +649,12 @@ def _dof(pb: _Problem) -> int:
     return int(pb.n_obs - (5 * pb.n_s + pb.n_tp * pb.n_t + int(pb.has_global)) + 6)
 
 
-def _chi2_reduced(pb: _Problem, st: _State) -> float:
-    """χ²/dof of the current state with the weights of the delay file (1/σ²)."""
+def _chi2_reduced(pb: _Problem, resid: np.ndarray) -> float:
+    """χ²/dof of residuals ``resid`` (m, :func:`_residuals`) with the weights of the delay
+    file (1/σ²)."""
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
-    return float(np.sum((_residuals(pb, st) / sigma) ** 2) / dof) if dof > 0 else float("nan")
+    return float(np.sum((resid / sigma) ** 2) / dof) if dof > 0 else float("nan")
 
 
 def excess_noise_m(resid_m: np.ndarray, sigma_m: np.ndarray, dof: int) -> float:
@@ -674,20 +687,23 @@ def excess_noise_m(resid_m: np.ndarray, sigma_m: np.ndarray, dof: int) -> float:
     return float(np.sqrt(0.5 * (lo + hi)))
 
 
-def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings):
+def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid):
     """Alternate the excess-noise estimate and the weighted solution until ε settles.
 
     The residuals of a converged solution give ε; the solution is iterated again with weights
     1/(σ² + ε²) from where it stands (a change of weights moves it little, so one or two
     Gauss–Newton steps converge), and the cycle repeats until ε changes by < 1e-4 relative.
+    ``resid`` are the residuals of the converged state ``st`` (m).
     """
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
-    if excess_noise_m(_residuals(pb, st), sigma, dof) == 0.0:
+    new = excess_noise_m(resid, sigma, dof)
+    if new == 0.0:
         return 0.0, it  # χ² ≤ dof already: the weights and the factorisation stand
     eps = 0.0
-    for _ in range(8):
-        new = excess_noise_m(_residuals(pb, st), sigma, dof)
+    for cycle in range(8):
+        if cycle > 0:  # the first estimate is that of the residuals given
+            new = excess_noise_m(_residuals(pb, st), sigma, dof)
         settled = abs(new - eps) <= 1e-4 * max(new, 1e-300)
         eps = new
         pb.w_obs = 1.0 / np.sqrt(sigma**2 + eps**2)
@@ -857,12 +873,34 @@ def _rhs(pb: _Problem, lin: _Linear):
     return b_s.reshape(-1), border
 
 
-def _assemble(pb: _Problem, lin: _Linear, timings: dict):
-    """Blocks of the reduced matrix, its rhs, and the border column of the global length."""
-    t0 = time.perf_counter()
+def _pair_blocks(pb: _Problem, lin: _Linear) -> np.ndarray:
+    """The 5×5 block of the reduced matrix of every co-observed star pair.
+
+    Parameters
+    ----------
+    pb : _Problem
+        Its network's pair contributions (t, i, j), sorted by pair, and ``chunk_pairs``.
+    lin : _Linear
+        The whitened star partials ``At`` [n_t, n_max, 5] (1/rad) and the tiles' orthonormal
+        bases ``U`` [n_t, n_max, p].
+
+    Returns
+    -------
+    ndarray[n_u, 25]
+        Σ over the tiles that observed both stars of (δ_ij − U_i·U_j) a_i a_jᵀ, row-major,
+        for the pairs ``net.uniq_sa >= net.uniq_sb`` (1/rad², per yr for proper motions).
+
+    Notes
+    -----
+    The work is done in a transposed layout (components × contributions), in chunks that
+    stay in cache: the sums over each pair's contributions are then contiguous for
+    ``reduceat``, several times faster than over the rows of a (contributions × 25) array.
+    """
     net = pb.net
-    b_s, border = _rhs(pb, lin)
-    acc = np.empty((len(net.uniq_sa), 25))
+    n_flat = net.n_t * net.n_max
+    a_t = lin.At.reshape(n_flat, 5).T.copy()  # [5, n_t n_max]
+    u_t = lin.U.reshape(n_flat, -1).T.copy()  # [p, n_t n_max]
+    acc = np.empty((25, len(net.uniq_sa)))
     chunks = _chunks(net.group_starts, len(net.pair_t), pb.chunk_pairs)
     for c0, c1, u0, u1 in tqdm(
         chunks,
@@ -872,21 +910,31 @@ def _assemble(pb: _Problem, lin: _Linear, timings: dict):
         leave=False,
     ):
         t, i, j = net.pair_t[c0:c1], net.pair_i[c0:c1], net.pair_j[c0:c1]
-        q = (i == j) - np.einsum("cp,cp->c", lin.U[t, i], lin.U[t, j])
-        ai = lin.At[t, i] * q[:, None]
-        vals = (ai[:, :, None] * lin.At[t, j][:, None, :]).reshape(-1, 25)
-        acc[u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=0)
+        fi, fj = t * net.n_max + i, t * net.n_max + j
+        q = (i == j) - np.einsum("pn,pn->n", np.take(u_t, fi, axis=1), np.take(u_t, fj, axis=1))
+        ai = np.take(a_t, fi, axis=1) * q
+        vals = (ai[:, None, :] * np.take(a_t, fj, axis=1)[None, :, :]).reshape(25, -1)
+        acc[:, u0:u1] = np.add.reduceat(vals, net.group_starts[u0:u1] - c0, axis=1)
+    return acc.T
+
+
+def _assemble(pb: _Problem, lin: _Linear, timings: dict):
+    """Blocks of the reduced matrix, its rhs, the border column of the global length, and the
+    pair blocks (:func:`_pair_blocks`) they were scattered from."""
+    t0 = time.perf_counter()
+    net = pb.net
+    b_s, border = _rhs(pb, lin)
+    acc = _pair_blocks(pb, lin)
     sizes = [5 * (s1 - s0) for s0, s1 in net.blocks]
     diag = [np.zeros((s, s)) for s in sizes]
     sub = [np.zeros((sizes[k + 1], sizes[k])) for k in range(len(sizes) - 1)]
+    # Only the lower triangle of the diagonal blocks is filled (pairs s_a >= s_b): the block
+    # Cholesky reads no more, so the blocks are not symmetrised.
     for kind, k, u_idx, flat in net.targets:
         target = diag[k] if kind == "diag" else sub[k]
         target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
-    for k in range(len(diag)):
-        Dk = np.tril(diag[k])
-        diag[k] = Dk + np.tril(Dk, -1).T
     timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
-    return diag, sub, b_s, border
+    return diag, sub, b_s, border, acc
 
 
 def _constraints(pb: _Problem, st: _State):
@@ -936,9 +984,11 @@ def _bordered_solve(pb: _Problem, fac, b_s, border, Gs, GE, cs):
     # A = [n_sg, G, G_E]: x = Z (b + A v), v = (−δg, −λ, μ) with λ the multipliers and
     # μ = G_Eᵀx; the conditions n_gsᵀx + n_gg δg = b_g, Gᵀx = c and G_Eᵀx = μ give
     # (AᵀZA − E) v = (b_g, c, 0) − AᵀZb with E = diag(n_gg, 0₆, I₆).
-    ZA = fac.solve(Acol)
-    Zb = fac.solve(b_s)
+    # One solve for the border columns and the right-hand side: the solve is bound by reading
+    # the factor, so the extra column is free.
     n_b = Acol.shape[1]
+    sol = fac.solve(np.column_stack([Acol, b_s]))
+    ZA, Zb = sol[:, :n_b], sol[:, n_b]
     E = np.zeros((n_b, n_b))
     rhs = np.zeros(n_b)
     o = 0
@@ -968,7 +1018,7 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised 
     the iteration has the same fixed point; the matrix only sets how fast it gets there.
     """
     if F is None:
-        diag, sub, b_s, border = _assemble(pb, lin, timings)
+        diag, sub, b_s, border, pairs = _assemble(pb, lin, timings)
         d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
         d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
         scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
@@ -978,7 +1028,7 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised 
         fac = _factor(pb, diag, sub, GE)
         del diag, sub
         timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
-        F = _Factorised(fac, lin, scale_cols, GE, pb.w_obs, {})
+        F = _Factorised(fac, lin, scale_cols, GE, pb.w_obs, {}, pairs)
     else:
         t0 = time.perf_counter()
         b_s, border = _rhs(pb, lin)
@@ -1134,7 +1184,7 @@ def _finish(
         timings["formal_errors_s"] = time.perf_counter() - t0
     if diagnostics:
         t0 = time.perf_counter()
-        condition.update(_condition(fac, border, gauge_modes(st.params), net, pb.n_x))
+        condition.update(_condition(fac, border, it.F.pairs, gauge_modes(st.params), net, pb.n_x))
         timings["diagnostics_s"] = time.perf_counter() - t0
     timings["total_s"] = time.perf_counter() - t_start
     return GridSolution(
@@ -1217,15 +1267,7 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
     Rinv = np.linalg.inv(lin.R)
     var_t = np.sum(Rinv**2, axis=2)  # diag((TᵀT)⁻¹)
     V = np.einsum("tpq,tiq->tpi", Rinv, lin.U)  # R⁻¹Uᵀ, [n_t, p, n_max]
-    n_p = len(net.pair_t)
-    for c0 in range(0, n_p, 400_000):
-        sl = slice(c0, c0 + 400_000)
-        t, i, j = net.pair_t[sl], net.pair_i[sl], net.pair_j[sl]
-        C = Cu[net.pair_uid[sl]].reshape(-1, 5, 5)
-        cij = np.einsum("ck,ckl,cl->c", lin.At[t, i], C, lin.At[t, j])
-        wgt = np.where(i == j, 1.0, 2.0) * cij
-        for p in range(n_tp):
-            var_t[:, p] += np.bincount(t, wgt * V[t, p, i] * V[t, p, j], minlength=net.n_t)
+    var_t[:, :n_tp] += _tile_pair_sums(Cu, V, lin, net, n_tp)
     if has_global:
         hg = np.einsum("tpi,ti->tp", V, lin.gt)
         valid = net.slots < len(net.star_obs)
@@ -1237,37 +1279,70 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
     return sig_x, sig_t, float(np.sqrt(var_g)) if has_global else float("nan")
 
 
-def _condition(fac, bs, G: np.ndarray, net: _Network, n_x: int) -> dict:
-    """Condition estimate of the constrained star system and gauge-mode Rayleigh quotients."""
+def _tile_pair_sums(Cu: np.ndarray, V: np.ndarray, lin: _Linear, net: _Network, n_tp: int):
+    """Σ_ij V_pi V_pj a_iᵀ C_{s_i s_j} a_j per tile and tile parameter, ``[n_t, n_tp]``.
+
+    Parameters
+    ----------
+    Cu : ndarray[n_u, 25]
+        Constrained covariance block of every co-observed star pair (rad², row-major 5×5).
+    V : ndarray[n_t, n_tp, n_max]
+        R⁻¹Uᵀ of each tile.
+    lin : _Linear
+        Its whitened star partials ``At``.
+    net : _Network
+        The pair contributions (t, i, j), sorted by pair.
+
+    Notes
+    -----
+    In the transposed layout (components × contributions) of :func:`_pair_blocks`, in
+    cache-sized chunks, as a_iᵀ (C a_j): two small contractions over contiguous rows, not a
+    three-operand einsum over a (contributions × 25) gather.
+    """
+    n_flat = net.n_t * net.n_max
+    a_t = lin.At.reshape(n_flat, 5).T.copy()  # [5, n_t n_max]
+    v_t = V.transpose(1, 0, 2).reshape(n_tp, n_flat)  # [p, n_t n_max]
+    c_t = Cu.T.copy()  # [25, n_u]
+    out = np.zeros((net.n_t, n_tp))
+    size = 50_000
+    for c0 in range(0, len(net.pair_t), size):
+        t, i, j = net.pair_t[c0 : c0 + size], net.pair_i[c0 : c0 + size], net.pair_j[c0 : c0 + size]
+        fi, fj = t * net.n_max + i, t * net.n_max + j
+        cu = np.take(c_t, net.pair_uid[c0 : c0 + size], axis=1).reshape(5, 5, -1)
+        y = np.einsum("kln,ln->kn", cu, np.take(a_t, fj, axis=1))  # C a_j
+        cij = np.einsum("kn,kn->n", np.take(a_t, fi, axis=1), y)
+        cij *= np.where(i == j, 1.0, 2.0)  # the pairs are i >= j: the others by symmetry
+        vi, vj = np.take(v_t, fi, axis=1), np.take(v_t, fj, axis=1)
+        for p in range(n_tp):
+            out[:, p] += np.bincount(t, cij * vi[p] * vj[p], minlength=net.n_t)
+    return out
+
+
+def _condition(fac, bs, pairs: np.ndarray, G: np.ndarray, net: _Network, n_x: int) -> dict:
+    """Condition estimate of the constrained star system and gauge-mode Rayleigh quotients.
+
+    Products with N use the sparse matrix of the co-observed pairs' 5×5 blocks (~2 million
+    numbers at the nominal scale), not the block factor (~30 million): each costs a tenth of
+    the memory traffic.  Products with the constrained inverse solve with the factor.
+    """
     from scipy.sparse.linalg import LinearOperator, eigsh
 
-    ZA, M, Acol = bs["ZA"], bs["M"], bs["Acol"]
+    ZA, M = bs["ZA"], bs["M"]
     Minv = np.linalg.inv(M)
-    n_b = Acol.shape[1]
-    # The factorised matrix is N + G_E G_Eᵀ; the border columns after the gauge hold G_E.
-    GE = Acol[:, n_b - 6 :]
-
-    def n_mul(v):
-        lt = fac.matvec_factor_t(v)
-        return _l_mul(fac, lt) - GE @ (GE.T @ v)
+    N = _sparse_normal(pairs, net)
 
     def c_mul(v):
         return fac.solve(v) - ZA @ (Minv @ (ZA.T @ v))
 
-    # Jacobi scaling by the diagonal of N (from the factor: diag(L Lᵀ) − diag(G_E G_Eᵀ)).
-    dN = np.concatenate([np.sum(D**2, axis=1) for D in fac.diag])
-    dN[fac.offsets[1] :] += (
-        np.concatenate([np.sum(S**2, axis=1) for S in fac.sub]) if fac.sub else 0.0
-    )
-    dN -= np.sum(GE**2, axis=1)
-    s = 1.0 / np.sqrt(dN)
-    opN = LinearOperator((n_x, n_x), matvec=lambda v: s * n_mul(s * v), dtype=np.float64)
+    # Jacobi scaling by the diagonal of N.
+    s = 1.0 / np.sqrt(N.diagonal())
+    opN = LinearOperator((n_x, n_x), matvec=lambda v: s * (N @ (s * v)), dtype=np.float64)
     opC = LinearOperator((n_x, n_x), matvec=lambda v: c_mul(v / s) / s, dtype=np.float64)
     lam_max = float(eigsh(opN, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
     inv_min = float(eigsh(opC, k=1, which="LA", tol=1e-3, return_eigenvectors=False)[0])
     Gs = G / s[:, None]  # in the scaled variables
     Gs /= np.linalg.norm(Gs, axis=0)
-    rq = [float(g @ (s * n_mul(s * g))) / lam_max for g in Gs.T]
+    rq = [float(g @ (s * (N @ (s * g)))) / lam_max for g in Gs.T]
     return {
         "condition_number": lam_max * inv_min,
         "lambda_max_scaled": lam_max,
@@ -1276,13 +1351,25 @@ def _condition(fac, bs, G: np.ndarray, net: _Network, n_x: int) -> dict:
     }
 
 
-def _l_mul(fac: BlockTridiagonalCholesky, y: np.ndarray) -> np.ndarray:
-    """``L y`` for the block lower-bidiagonal factor."""
-    off = fac.offsets
-    out = np.empty_like(y)
-    for k in range(len(fac.diag)):
-        v = fac.diag[k] @ y[off[k] : off[k + 1]]
-        if k > 0:
-            v += fac.sub[k - 1] @ y[off[k - 1] : off[k]]
-        out[off[k] : off[k + 1]] = v
-    return out
+def _sparse_normal(pairs: np.ndarray, net: _Network):
+    """The reduced star matrix N as a sparse CSR matrix ``[5 n_s, 5 n_s]``.
+
+    Parameters
+    ----------
+    pairs : ndarray[n_u, 25]
+        The 5×5 block of every co-observed star pair (s_a ≥ s_b), row-major.
+    net : _Network
+        Its ``uniq_sa``, ``uniq_sb`` name the pairs.
+    """
+    from scipy.sparse import csr_matrix
+
+    comps = np.arange(5)
+    sa, sb = net.uniq_sa, net.uniq_sb
+    rows = (5 * sa[:, None, None] + comps[None, :, None]) + 0 * comps[None, None, :]
+    cols = (5 * sb[:, None, None] + comps[None, None, :]) + 0 * comps[None, :, None]
+    off = sa != sb  # the blocks above the diagonal are the transposes of those below
+    r = np.concatenate([rows.reshape(-1), cols[off].reshape(-1)])
+    c = np.concatenate([cols.reshape(-1), rows[off].reshape(-1)])
+    v = np.concatenate([pairs.reshape(-1), pairs[off].reshape(-1)])
+    n = 5 * net.n_s
+    return csr_matrix((v, (r, c)), shape=(n, n))
