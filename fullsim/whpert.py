@@ -34,7 +34,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
-from fullsim.mission.rng import stream
+from fullsim.mission.rng import stream, streams
 
 if TYPE_CHECKING:  # annotations only: fullsim.batch imports this module
     from fullsim.batch import BatchSetup
@@ -225,15 +225,15 @@ class ObsNoise:
 
     def _streams(self, name: str) -> list[np.random.Generator]:
         if name not in self._gens:
-            self._gens[name] = [
-                stream(self.seed, f"{self.prefix}.{name}", int(o)) for o in self.obs_ids
-            ]
+            # One generator per observation, all seeded at once (streams: ~5 µs each, where
+            # one stream() costs ~60 µs, a tenth of a surrogate task at τ = 100 ms).
+            self._gens[name] = streams(self.seed, f"{self.prefix}.{name}", self.obs_ids)
         return self._gens[name]
 
     def acquisition(self) -> np.ndarray:
         """Standard normals ``[B, 3]`` of the fringe-acquisition offsets (one lock each)."""
         return np.stack(
-            [stream(self.seed, "acquisition", int(o)).standard_normal(3) for o in self.obs_ids]
+            [g.standard_normal(3) for g in streams(self.seed, "acquisition", self.obs_ids)]
         )
 
     def draw(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:

@@ -9,9 +9,9 @@ purpose name and integer keys (tile id, observation id, ...).  Out: ``numpy.rand
 from __future__ import annotations
 
 import zlib
-from collections.abc import Iterator
 
 import numpy as np
+from numpy.random.bit_generator import ISeedSequence
 
 __all__ = ["purpose_code", "stream", "seed_sequence", "streams"]
 
@@ -43,12 +43,9 @@ def stream(seed: int, purpose: str, *keys: int) -> np.random.Generator:
     return np.random.Generator(np.random.PCG64DXSM(seed_sequence(seed, purpose, *keys)))
 
 
-# numpy's SeedSequence hash constants (numpy/random/bit_generator.pyx) and PCG64's 128-bit LCG
-# multiplier (numpy/random/src/pcg64/pcg64.h), for :func:`streams`.
+# numpy's SeedSequence hash constants (numpy/random/bit_generator.pyx), for :func:`streams`.
 _INIT_A, _MULT_A, _INIT_B, _MULT_B = 0x43B0D7E5, 0x931E8875, 0x8B51F9DD, 0x58F38DED
 _MIX_L, _MIX_R = 0xCA01F9DD, 0x4973F715
-_PCG_MULT = (2549297995355413924 << 64) + 4865540595714422341
-_MASK128 = (1 << 128) - 1
 
 
 def _seed_words(seed: int, code: int, keys: np.ndarray) -> np.ndarray:
@@ -94,12 +91,29 @@ def _seed_words(seed: int, code: int, keys: np.ndarray) -> np.ndarray:
     return little.view("<u8").astype(np.uint64)
 
 
-def streams(seed: int, purpose: str, keys) -> Iterator[np.random.Generator]:
-    """The streams ``stream(seed, purpose, key)`` of many keys, one after another.
+class _SeedWords(ISeedSequence):
+    """A seed sequence whose state is already known: the four words of a :func:`seed_sequence`
+    computed by :func:`_seed_words`.  PCG64DXSM asks its seed for exactly those
+    (``generate_state(4, uint64)``), so a generator built on it is the one :func:`stream` builds,
+    without SeedSequence's own hashing (most of the ~60 µs of :func:`stream`)."""
 
-    The same numbers as :func:`stream` key by key, several times faster for many keys: the
-    seed sequences are hashed for all keys at once and one generator is re-seeded per key
-    (PCG64DXSM's seeding: two LCG steps from the sequence's four words).
+    __slots__ = ("words",)
+
+    def __init__(self, words: np.ndarray):
+        self.words = words
+
+    def generate_state(self, n_words: int, dtype=np.uint32) -> np.ndarray:
+        if n_words != 4 or np.dtype(dtype) != np.uint64:
+            raise ValueError(f"only PCG64DXSM's 4 uint64 words are held, not {n_words} {dtype}")
+        return self.words.copy()
+
+
+def streams(seed: int, purpose: str, keys) -> list[np.random.Generator]:
+    """The streams ``stream(seed, purpose, key)`` of many keys.
+
+    The same numbers as :func:`stream` key by key, about ten times faster for many keys: the
+    seed sequences are hashed for all keys at once (:func:`_seed_words`) and each generator is
+    seeded with its words through numpy's seed-sequence protocol (:class:`_SeedWords`).
 
     Parameters
     ----------
@@ -110,31 +124,16 @@ def streams(seed: int, purpose: str, keys) -> Iterator[np.random.Generator]:
     keys : sequence of int
         One further key per stream.
 
-    Yields
-    ------
-    numpy.random.Generator
-        The stream of each key in turn.  It is the same object re-seeded for every key: draw
-        from it before taking the next.  (Seeds or keys outside [0, 2³²) are served by
-        :func:`stream`, one new generator per key.)
+    Returns
+    -------
+    list of numpy.random.Generator
+        One independent generator per key, in the order of ``keys``.  (Seeds or keys outside
+        [0, 2³²) are served by :func:`stream`.)
     """
     keys = np.asarray(keys, dtype=np.int64)
     if len(keys) == 0:
-        return
+        return []
     if not (0 <= int(seed) < 2**32 and keys.min() >= 0 and keys.max() < 2**32):
-        for k in keys:
-            yield stream(seed, purpose, int(k))
-        return
+        return [stream(seed, purpose, int(k)) for k in keys]
     words = _seed_words(int(seed), purpose_code(purpose), keys)
-    bit_gen = np.random.PCG64DXSM()
-    gen = np.random.Generator(bit_gen)
-    for w in words.tolist():
-        initstate = (w[0] << 64) | w[1]
-        inc = (((w[2] << 64) | w[3]) << 1 | 1) & _MASK128
-        state = ((inc + initstate) * _PCG_MULT + inc) & _MASK128
-        bit_gen.state = {
-            "bit_generator": "PCG64DXSM",
-            "state": {"state": state, "inc": inc},
-            "has_uint32": 0,
-            "uinteger": 0,
-        }
-        yield gen
+    return [np.random.Generator(np.random.PCG64DXSM(_SeedWords(w))) for w in words]

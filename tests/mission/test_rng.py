@@ -1,4 +1,4 @@
-"""Keyed random streams (fullsim.mission.rng): the many-key iterator against numpy's own
+"""Keyed random streams (fullsim.mission.rng): the many-key constructor against numpy's own
 SeedSequence and PCG64DXSM, key by key."""
 
 from __future__ import annotations
@@ -30,3 +30,14 @@ def test_streams_outside_one_word_fall_back_to_stream():
         want = [stream(seed, "x", k).normal(size=3) for k in keys]
         np.testing.assert_array_equal(np.array(got), np.array(want))
     assert list(streams(1, "x", [])) == []
+
+
+def test_streams_are_independent_objects():
+    """Each key has its own generator: drawing from one leaves the others where they were."""
+    keys = [4, 9, 4]
+    gens = streams(11, "white.gauge", keys)
+    assert len({id(g) for g in gens}) == 3
+    first = gens[0].standard_normal(6)
+    np.testing.assert_array_equal(gens[2].standard_normal(6), first)  # same key, fresh
+    np.testing.assert_array_equal(gens[1].standard_normal(6),
+                                  stream(11, "white.gauge", 9).standard_normal(6))  # fmt: skip
