@@ -45,25 +45,35 @@ def test_selected_inverse_matches_the_dense_inverse():
     np.testing.assert_allclose(fac.solve(b), np.linalg.solve(N, b), rtol=1e-12)
 
 
-def test_large_blocks_match_the_dense_inverse_and_cholesky():
-    """Blocks wider than the 256-column panel of the symmetric product, factorised in place."""
-    N, diag, sub, off = _random_block_tridiagonal([300, 530, 270], seed=3)
-    fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+def _assert_factor_and_inverse_match_dense(fac, N, off) -> list:
+    """The block factor against numpy's dense Cholesky of N, and the selected inverse against
+    numpy's dense inverse, block by block; returns the diagonal blocks of the inverse."""
+    K = len(off) - 1
     L = np.zeros_like(N)
-    for k in range(3):
+    for k in range(K):
         L[off[k] : off[k + 1], off[k] : off[k + 1]] = fac.diag[k]
-        if k < 2:
+        if k < K - 1:
             L[off[k + 1] : off[k + 2], off[k] : off[k + 1]] = fac.sub[k]
     np.testing.assert_allclose(L, np.linalg.cholesky(N), rtol=0, atol=1e-12 * np.sqrt(N.max()))
     Zd, Zs = fac.selected_inverse()
     Z = np.linalg.inv(N)
-    for k in range(3):
-        np.testing.assert_allclose(Zd[k], Z[off[k] : off[k + 1], off[k] : off[k + 1]],
-                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
-        assert np.array_equal(Zd[k], Zd[k].T)
-    for k in range(2):
-        np.testing.assert_allclose(Zs[k], Z[off[k + 1] : off[k + 2], off[k] : off[k + 1]],
-                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
+    tol = 1e-12 * np.abs(Z).max()
+    for k in range(K):
+        block = Z[off[k] : off[k + 1], off[k] : off[k + 1]]
+        np.testing.assert_allclose(Zd[k], block, rtol=0, atol=tol)
+    for k in range(K - 1):
+        block = Z[off[k + 1] : off[k + 2], off[k] : off[k + 1]]
+        np.testing.assert_allclose(Zs[k], block, rtol=0, atol=tol)
+    return Zd
+
+
+def test_large_blocks_match_the_dense_inverse_and_cholesky():
+    """Blocks wider than the 256-column panel of the symmetric product, factorised in place."""
+    N, diag, sub, off = _random_block_tridiagonal([300, 530, 270], seed=3)
+    fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+    Zd = _assert_factor_and_inverse_match_dense(fac, N, off)
+    for D in Zd:
+        assert np.array_equal(D, D.T)
 
 
 def test_sub_blocks_with_leading_zero_columns_match_the_dense_inverse_and_cholesky():
@@ -77,20 +87,7 @@ def test_sub_blocks_with_leading_zero_columns_match_the_dense_inverse_and_choles
     diag = [N[off[k] : off[k + 1], off[k] : off[k + 1]].copy() for k in range(4)]
     sub = [N[off[k + 1] : off[k + 2], off[k] : off[k + 1]].copy() for k in range(3)]
     fac = BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
-    L = np.zeros_like(N)
-    for k in range(4):
-        L[off[k] : off[k + 1], off[k] : off[k + 1]] = fac.diag[k]
-        if k < 3:
-            L[off[k + 1] : off[k + 2], off[k] : off[k + 1]] = fac.sub[k]
-    np.testing.assert_allclose(L, np.linalg.cholesky(N), rtol=0, atol=1e-12 * np.sqrt(N.max()))
-    Zd, Zs = fac.selected_inverse()
-    Z = np.linalg.inv(N)
-    for k in range(4):
-        np.testing.assert_allclose(Zd[k], Z[off[k] : off[k + 1], off[k] : off[k + 1]],
-                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
-    for k in range(3):
-        np.testing.assert_allclose(Zs[k], Z[off[k + 1] : off[k + 2], off[k] : off[k + 1]],
-                                   rtol=0, atol=1e-12 * np.abs(Z).max())  # fmt: skip
+    _assert_factor_and_inverse_match_dense(fac, N, off)
     b = np.sin(np.arange(len(N)))
     np.testing.assert_allclose(fac.solve(b), np.linalg.solve(N, b), rtol=1e-10)
 
