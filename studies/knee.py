@@ -332,6 +332,31 @@ def fit_knee(points: pd.DataFrame) -> dict[str, Any]:
     }
 
 
+def _delay_chi2(delays: pd.DataFrame, obs_true: pd.DataFrame, excess_m: float) -> dict:
+    """Truth-based χ²/dof of the delays after each tile's C and δB·S (model §13, "Excess noise").
+
+    The same delay-level figure as the uncalibrated-delay study's points
+    (:func:`studies.uncalibrated.tile_fit_residuals`): reported minus true delay, each tile's
+    offset and baseline error fitted away, χ²/dof with the file's formal errors
+    (``delay_err_tile_chi2_reduced``) and with the grid fit's excess noise ``excess_m`` (m) in
+    quadrature (``delay_err_tile_chi2_reduced_eff``); ``delay_err_tile_chi2_se`` = √(2/dof).
+    """
+    from studies.uncalibrated import tile_fit_residuals
+
+    pos = pd.Index(obs_true["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
+    sigma = delays["sigma_m"].to_numpy()
+    resid, used, dof = tile_fit_residuals(
+        delays["delay_m"].to_numpy() - delays["true_delay_m"].to_numpy(), sigma,
+        delays["tile_id"].to_numpy(), obs_true[["star_x", "star_y", "star_z"]].to_numpy()[pos],
+    )  # fmt: skip
+    r, s2 = resid[used], sigma[used] ** 2
+    return {
+        "delay_err_tile_chi2_reduced": float(np.sum(r**2 / s2) / dof),
+        "delay_err_tile_chi2_reduced_eff": float(np.sum(r**2 / (s2 + excess_m**2)) / dof),
+        "delay_err_tile_chi2_se": math.sqrt(2.0 / dof),
+    }
+
+
 def knee_point_task(task: TaskSpec) -> pd.DataFrame:
     """Runner task: add σ_u · e_case to a σ_u = 0 delay file, grid fit, score (one row)."""
     from fullsim.mission.io import read_parquet
@@ -379,6 +404,9 @@ def knee_point_task(task: TaskSpec) -> pd.DataFrame:
         "excess_noise_nm": float("nan"),
         "actual_over_formal_pos": float("nan"),
         "err_pos_uas_with_excess": float("nan"),
+        "delay_err_tile_chi2_reduced": float("nan"),
+        "delay_err_tile_chi2_reduced_eff": float("nan"),
+        "delay_err_tile_chi2_se": float("nan"),
     }
     if zero and g.excess_noise:
         sol_e = solve(*args, excess_noise=True, formal_errors=True, **kw)
@@ -387,6 +415,7 @@ def knee_point_task(task: TaskSpec) -> pd.DataFrame:
             excess_noise_nm=sol_e.excess_noise_m * 1e9,
             actual_over_formal_pos=sc_e["actual_over_formal_pos"],
             err_pos_uas_with_excess=sc_e["err_pos_uas"],
+            **_delay_chi2(delays, sched["obs_true"], sol_e.excess_noise_m),
         )
     row["fit_s"] = time.perf_counter() - t0
     return pd.DataFrame([row])

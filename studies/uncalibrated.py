@@ -31,7 +31,7 @@ Options (``[study]`` table of the study file, or keyword arguments):
   (default :func:`studies.mission.default_batch`);
   ``device`` ("cpu").
 - ``overwrite`` (false): discard earlier runs in the output directory made with another
-  configuration, seed or code version (otherwise they are refused).
+  configuration, seed or model version (otherwise they are refused).
 - ``check`` table: ``enabled`` (true), ``sigma_u_nm`` (1.5), ``batch`` (observations per
   full-simulator task, default as ``batch``), ``config`` (configuration overrides, by section,
   that define the check scale; empty: the main scale), ``n_seeds`` (1: noise realisations per
@@ -60,9 +60,10 @@ Choices where the model leaves room (also for docs/model.md):
   with bit-identical delays; docs/results/uncalibrated_delay_nominal);
   configs/study_uncalibrated_quick.toml uses 10 s integrations on the same network.
 
-Resuming: the simulator runs and the grid fits are runner tasks fingerprinted with the code
-version (git commit), so a rerun resumes only with the same code; after a commit the earlier
-runs are refused (``overwrite = true`` discards them).
+Resuming: the simulator runs and the grid fits are runner tasks fingerprinted with the model
+version (``MODEL_VERSION``, bumped whenever the numbers change; model §16.4), the seed and the
+configuration, so a rerun resumes across commits that leave the numbers alone; a run made with
+another model version, seed or configuration is refused (``overwrite = true`` discards it).
 """
 
 from __future__ import annotations

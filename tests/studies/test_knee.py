@@ -212,6 +212,14 @@ def test_study_at_test_scale_writes_every_output(tmp_path):
     anchor = r.loc["field-mission-gauss-l0.1"]
     assert anchor["n_seeds"] == 2 and anchor["sigma_k_seed_sd_pm"] > 0
     assert r.loc["field-obs-gauss", "n_seeds"] == 1
+    # The σ_u = 0 fits carry the delay-level χ² after the tile terms, before and with the
+    # excess noise (which can only lower it); the other points leave it empty.
+    rows = pd.read_csv(tmp_path / "knee" / "results.csv")
+    zero = rows["sigma_u_m"] == 0.0
+    chi2, eff = rows["delay_err_tile_chi2_reduced"], rows["delay_err_tile_chi2_reduced_eff"]
+    assert zero.any() and np.isfinite(chi2[zero]).all() and chi2[~zero].isna().all()
+    assert (eff[zero] <= chi2[zero]).all() and (rows["delay_err_tile_chi2_se"][zero] > 0).all()
+    assert ((eff[zero] < chi2[zero]) == (rows["excess_noise_nm"][zero] > 0)).all()
     # Rerunning resumes: every grid fit is found done.
     s2 = run_study("knee", KNEE_TEST, tmp_path / "knee", scheduler="synchronous", progress=False)
     assert s2["sweep"]["n_skipped"] == s2["sweep"]["n_tasks"]
