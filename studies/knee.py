@@ -72,8 +72,12 @@ from studies.common import (
     write_summary,
 )
 from studies.runner import TaskSpec, collect, run_tasks, sha256_file
+from studies.tiles import delay_chi2_after_tiles, tile_projection
 
-__all__ = ["DEFAULTS", "knee_cases", "unit_error", "tile_projection", "fit_knee", "run_knee"]
+__all__ = [
+    "DEFAULTS", "knee_cases", "unit_error", "tile_projection", "delay_chi2_after_tiles",
+    "fit_knee", "run_knee",
+]  # fmt: skip
 
 ELLS = (0.0, 0.01, 0.03, 0.1, 0.3, 1.0, 3.0)
 ANCHORS = ("field-mission-gauss-l0.1", "cubic-radius")
@@ -229,50 +233,6 @@ def unit_error(case: dict, cfg: Config, seed: int, obs_true: pd.DataFrame) -> np
     return _amplitude(amp, np.searchsorted(ref, field(az, el)) / len(ref))
 
 
-def tile_projection(
-    err: np.ndarray, sigma_m: np.ndarray, tile_id: np.ndarray, obs: pd.DataFrame
-) -> np.ndarray:
-    """What each tile's grid parameters leave of an error: weighted residual per observation.
-
-    The tile model of model §13: a delay offset and two small rotations of the baseline about
-    ŷ and ẑ of the tile (the derivative of B·s is (ω × B)·s), fitted tile by tile by weighted
-    least squares (weights 1/σ²).
-
-    Parameters
-    ----------
-    err : ndarray[N]
-        The error at each observation (any unit).
-    sigma_m : ndarray[N]
-        Formal errors, m (weights).
-    tile_id : ndarray[N]
-    obs : DataFrame
-        The observations' schedule rows (``breg_*``, ``boresight_*``, ``star_*``), [N].
-
-    Returns
-    -------
-    ndarray[N]
-        The residual of each observation after its tile's fit (NaN in tiles of three or fewer).
-    """
-    B = obs[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
-    z = obs[["boresight_x", "boresight_y", "boresight_z"]].to_numpy(np.float64)
-    s = obs[["star_x", "star_y", "star_z"]].to_numpy(np.float64)
-    x = B / np.linalg.norm(B, axis=1)[:, None]
-    y = np.cross(z, x)
-    a = np.column_stack(
-        [np.ones(len(err)), np.sum(np.cross(y, B) * s, 1), np.sum(np.cross(z, B) * s, 1)]
-    )
-    w = 1.0 / np.asarray(sigma_m, np.float64) ** 2
-    tiles, inv = np.unique(np.asarray(tile_id), return_inverse=True)
-    normal = np.zeros((len(tiles), 3, 3))
-    np.add.at(normal, inv, w[:, None, None] * a[:, :, None] * a[:, None, :])
-    rhs = np.zeros((len(tiles), 3))
-    np.add.at(rhs, inv, (w * err)[:, None] * a)
-    ok = np.bincount(inv, minlength=len(tiles)) > 3
-    coef = np.zeros((len(tiles), 3))
-    coef[ok] = np.linalg.solve(normal[ok], rhs[ok][..., None])[..., 0]
-    return np.where(ok[inv], err - np.einsum("ij,ij->i", a, coef[inv]), np.nan)
-
-
 def _law(s, s0, sk):
     return s0 * np.sqrt(1.0 + (s / sk) ** 2)
 
@@ -332,31 +292,6 @@ def fit_knee(points: pd.DataFrame) -> dict[str, Any]:
     }
 
 
-def _delay_chi2(delays: pd.DataFrame, obs_true: pd.DataFrame, excess_m: float) -> dict:
-    """Truth-based χ²/dof of the delays after each tile's C and δB·S (model §13, "Excess noise").
-
-    The same delay-level figure as the uncalibrated-delay study's points
-    (:func:`studies.uncalibrated.tile_fit_residuals`): reported minus true delay, each tile's
-    offset and baseline error fitted away, χ²/dof with the file's formal errors
-    (``delay_err_tile_chi2_reduced``) and with the grid fit's excess noise ``excess_m`` (m) in
-    quadrature (``delay_err_tile_chi2_reduced_eff``); ``delay_err_tile_chi2_se`` = √(2/dof).
-    """
-    from studies.uncalibrated import tile_fit_residuals
-
-    pos = pd.Index(obs_true["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
-    sigma = delays["sigma_m"].to_numpy()
-    resid, used, dof = tile_fit_residuals(
-        delays["delay_m"].to_numpy() - delays["true_delay_m"].to_numpy(), sigma,
-        delays["tile_id"].to_numpy(), obs_true[["star_x", "star_y", "star_z"]].to_numpy()[pos],
-    )  # fmt: skip
-    r, s2 = resid[used], sigma[used] ** 2
-    return {
-        "delay_err_tile_chi2_reduced": float(np.sum(r**2 / s2) / dof),
-        "delay_err_tile_chi2_reduced_eff": float(np.sum(r**2 / (s2 + excess_m**2)) / dof),
-        "delay_err_tile_chi2_se": math.sqrt(2.0 / dof),
-    }
-
-
 def knee_point_task(task: TaskSpec) -> pd.DataFrame:
     """Runner task: add σ_u · e_case to a σ_u = 0 delay file, grid fit, score (one row)."""
     from fullsim.mission.io import read_parquet
@@ -404,9 +339,11 @@ def knee_point_task(task: TaskSpec) -> pd.DataFrame:
         "excess_noise_nm": float("nan"),
         "actual_over_formal_pos": float("nan"),
         "err_pos_uas_with_excess": float("nan"),
-        "delay_err_tile_chi2_reduced": float("nan"),
-        "delay_err_tile_chi2_reduced_eff": float("nan"),
-        "delay_err_tile_chi2_se": float("nan"),
+        **{
+            f"delay_err_{m}_{k}": float("nan")
+            for m in ("grid", "tile")
+            for k in ("rms_nm", "chi2_reduced", "chi2_reduced_eff", "chi2_se")
+        },  # fmt: skip
     }
     if zero and g.excess_noise:
         sol_e = solve(*args, excess_noise=True, formal_errors=True, **kw)
@@ -415,7 +352,7 @@ def knee_point_task(task: TaskSpec) -> pd.DataFrame:
             excess_noise_nm=sol_e.excess_noise_m * 1e9,
             actual_over_formal_pos=sc_e["actual_over_formal_pos"],
             err_pos_uas_with_excess=sc_e["err_pos_uas"],
-            **_delay_chi2(delays, sched["obs_true"], sol_e.excess_noise_m),
+            **delay_chi2_after_tiles(delays, sched["obs_true"], sol_e.excess_noise_m),
         )
     row["fit_s"] = time.perf_counter() - t0
     return pd.DataFrame([row])

@@ -90,6 +90,7 @@ from studies.common import (
 )
 from studies.runner import TaskSpec, collect, run_tasks, sha256_file
 from studies.study_plots import plot_uncalibrated
+from studies.tiles import delay_chi2_after_tiles, tile_fit_residuals
 
 __all__ = [
     "DEFAULTS",
@@ -134,53 +135,6 @@ def _with_uncal(cfg: Config, form: str, sigma_m: float) -> Config:
     return cfg.with_overrides(
         errors={"uncalibrated_form": form, "uncalibrated_sigma_m": float(sigma_m)}
     )
-
-
-def tile_fit_residuals(
-    err_m: np.ndarray, sigma_m: np.ndarray, tile_id: np.ndarray, s_true: np.ndarray
-) -> tuple[np.ndarray, np.ndarray, int]:
-    """Residuals of delay errors after each tile's four grid parameters are fitted away.
-
-    A tile's delays carry a constant C (zero points) and the baseline error δB·S, which the
-    grid fit solves for; what remains is the noise the catalog sees.  Per tile, weighted least
-    squares of ``err_m`` on [1, S_x, S_y, S_z]; tiles with four observations or fewer (no
-    residual degree of freedom) are left out.
-
-    Parameters
-    ----------
-    err_m : ndarray[N]
-        Reported minus true delay, metres.
-    sigma_m : ndarray[N]
-        Formal errors of the reported delays, metres (weights 1/σ²).
-    tile_id : ndarray[N]
-        Tile of each delay.
-    s_true : ndarray[N, 3]
-        Unit direction of each observed star (ecliptic frame of the catalog).
-
-    Returns
-    -------
-    resid_m : ndarray[N]
-        Residual of each delay, metres (NaN in left-out tiles).
-    used : ndarray[N] of bool
-        Whether the delay's tile was fitted.
-    dof : int
-        Degrees of freedom of the used delays (their count minus four per fitted tile).
-    """
-    err = np.asarray(err_m, np.float64)
-    a = np.column_stack([np.ones(len(err)), np.asarray(s_true, np.float64)])  # [N, 4]
-    w = 1.0 / np.asarray(sigma_m, np.float64) ** 2
-    tiles, inv = np.unique(np.asarray(tile_id), return_inverse=True)
-    n_tiles = len(tiles)
-    normal = np.zeros((n_tiles, 4, 4))
-    np.add.at(normal, inv, w[:, None, None] * a[:, :, None] * a[:, None, :])
-    rhs = np.zeros((n_tiles, 4))
-    np.add.at(rhs, inv, (w * err)[:, None] * a)
-    fitted = np.bincount(inv, minlength=n_tiles) > 4
-    coef = np.zeros((n_tiles, 4))
-    coef[fitted] = np.linalg.solve(normal[fitted], rhs[fitted][..., None])[..., 0]
-    used = fitted[inv]
-    resid = np.where(used, err - np.einsum("ij,ij->i", a, coef[inv]), np.nan)
-    return resid, used, int(used.sum() - 4 * fitted.sum())
 
 
 def add_uncalibrated(
@@ -316,15 +270,10 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
     write_json_atomic(out / "summary.json", json_clean(fit))
     if not sol.success:
         raise RuntimeError(f"grid fit of {p['label']} did not converge: {sol.message}")
-    # Delay noise as the catalog sees it: errors after each tile's C and δB·S are fitted away
-    # (a delay-level comparison of fidelities that the network's weak modes do not blur).
-    obs = sched["obs_true"]
-    pos = pd.Index(obs["obs_id"].to_numpy()).get_indexer(delays["obs_id"].to_numpy())
-    sigma = delays["sigma_m"].to_numpy()
-    resid, used, dof = tile_fit_residuals(
-        delays["delay_m"].to_numpy() - delays["true_delay_m"].to_numpy(), sigma,
-        delays["tile_id"].to_numpy(), obs[["star_x", "star_y", "star_z"]].to_numpy()[pos],
-    )  # fmt: skip
+    # Delay noise as the catalog sees it: errors after each tile's terms are fitted away (a
+    # delay-level comparison of fidelities that the network's weak modes do not blur), under
+    # the grid fit's tile model and under [1, S]; with the file's errors and with ε.
+    chi2 = delay_chi2_after_tiles(delays, sched["obs_true"], sol.excess_noise_m)
     row = {
         "label": p["label"],
         "scale": p["scale"],
@@ -335,13 +284,7 @@ def point_task(task: TaskSpec) -> pd.DataFrame:
         **{k: fit[k] for k in _ERR_KEYS},
         "err_pos_se_uas": fit["err_pos_uas"] / math.sqrt(2.0 * fit["n_stars"]),
         "uncal_rms_nm": float(np.sqrt(np.mean(term**2)) * 1e9),
-        "delay_err_tile_rms_nm": float(np.sqrt(np.mean(resid[used] ** 2)) * 1e9),
-        "delay_err_tile_chi2_reduced": float(np.sum((resid[used] / sigma[used]) ** 2) / dof),
-        # The same with the grid fit's weights (formal error and excess noise in quadrature).
-        "delay_err_tile_chi2_reduced_eff": float(
-            np.sum(resid[used] ** 2 / (sigma[used] ** 2 + sol.excess_noise_m**2)) / dof
-        ),
-        "delay_err_tile_chi2_se": math.sqrt(2.0 / dof),
+        **chi2,
         "excess_noise_nm": sol.excess_noise_m * 1e9,
         "chi2_reduced_formal": sol.chi2_reduced_formal,
         "n_obs_flagged": int(fit["n_obs_flagged"]),

@@ -10,6 +10,9 @@ Evidence used:
   grid of the disk (an independent quadrature); the uniform laws have uniform moments;
 - the joint fit recovers planted σ₀ and σ_k exactly without noise and within its errors (pulls)
   with noise;
+- the delay-level χ² after the tile terms: planted tile terms plus white noise with a planted
+  excess ε over the formal errors give χ²/dof = (σ² + ε²)/σ² with weights 1/σ² and 1 with
+  weights 1/(σ² + ε²), within 4 SE, under both tile models;
 - the study at test scale writes every output, with finite σ_k and a seed scatter for the anchors.
 """
 
@@ -21,6 +24,7 @@ import pytest
 
 from studies.knee import (
     _tile_fields,
+    delay_chi2_after_tiles,
     fit_knee,
     knee_cases,
     tile_projection,
@@ -133,6 +137,37 @@ def test_tile_projection_removes_a_planted_tile_model(study_sched):
     assert abs(np.mean(left[ok] ** 2) / expect - 1.0) < 4 * np.sqrt(2.0 / ok.sum())
 
 
+def test_delay_chi2_sees_a_planted_excess_under_both_tile_models(study_sched):
+    _, sched = study_sched
+    obs = sched.obs_true
+    rng = np.random.default_rng(11)
+    n_t = int(obs["tile_id"].max()) + 1
+    B = obs[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy()
+    s = obs[["star_x", "star_y", "star_z"]].to_numpy()
+    # Tile terms of both models (offset and a full δB, length change included): the 4-parameter
+    # fit removes them all; the grid model would leave δB's length part, so it is kept out of
+    # the grid check by planting only ⊥-B terms there.
+    db = rng.normal(0, 1e-9, (n_t, 3))[obs["tile_id"]]
+    db_perp = db - np.sum(db * B, 1)[:, None] * B / np.sum(B * B, 1)[:, None]
+    c = rng.normal(0, 1e-8, n_t)[obs["tile_id"]]
+    sigma = rng.uniform(2e-10, 4e-10, len(obs))
+    excess = 2e-10
+    noise = np.sqrt(sigma**2 + excess**2) * rng.standard_normal(len(obs))
+    ratio = np.sum(1.0 + excess**2 / sigma**2) / len(obs)  # E[r²/σ²] per residual, ≈
+    for planted, models in ((c + np.sum(db_perp * s, 1), ("grid", "tile")),
+                            (c + np.sum(db * s, 1), ("tile",))):  # fmt: skip
+        true = np.zeros(len(obs))
+        d = pd.DataFrame({"obs_id": obs["obs_id"], "tile_id": obs["tile_id"], "sigma_m": sigma,
+                          "true_delay_m": true, "delay_m": planted + noise})  # fmt: skip
+        out = delay_chi2_after_tiles(d.iloc[::-1], obs, excess)  # order must not matter
+        for m in models:
+            se = out[f"delay_err_{m}_chi2_se"]
+            assert abs(out[f"delay_err_{m}_chi2_reduced_eff"] - 1.0) < 4 * se, (m, out)
+            # With weights 1/σ² the residuals are heavier by (σ² + ε²)/σ² (σ varies, so the
+            # expectation is the mean ratio; its scatter is larger than √(2/dof): 8 SE).
+            assert abs(out[f"delay_err_{m}_chi2_reduced"] / ratio - 1.0) < 8 * se, (m, out)
+
+
 def test_tile_field_normalisation_holds_on_a_dense_grid():
     n = 301
     x, y = np.meshgrid(np.linspace(-1, 1, n), np.linspace(-1, 1, n))
@@ -216,10 +251,12 @@ def test_study_at_test_scale_writes_every_output(tmp_path):
     # excess noise (which can only lower it); the other points leave it empty.
     rows = pd.read_csv(tmp_path / "knee" / "results.csv")
     zero = rows["sigma_u_m"] == 0.0
-    chi2, eff = rows["delay_err_tile_chi2_reduced"], rows["delay_err_tile_chi2_reduced_eff"]
-    assert zero.any() and np.isfinite(chi2[zero]).all() and chi2[~zero].isna().all()
-    assert (eff[zero] <= chi2[zero]).all() and (rows["delay_err_tile_chi2_se"][zero] > 0).all()
-    assert ((eff[zero] < chi2[zero]) == (rows["excess_noise_nm"][zero] > 0)).all()
+    for m in ("grid", "tile"):
+        chi2 = rows[f"delay_err_{m}_chi2_reduced"]
+        eff = rows[f"delay_err_{m}_chi2_reduced_eff"]
+        assert zero.any() and np.isfinite(chi2[zero]).all() and chi2[~zero].isna().all()
+        assert (eff[zero] <= chi2[zero]).all() and (rows[f"delay_err_{m}_chi2_se"][zero] > 0).all()
+        assert ((eff[zero] < chi2[zero]) == (rows["excess_noise_nm"][zero] > 0)).all()
     # Rerunning resumes: every grid fit is found done.
     s2 = run_study("knee", KNEE_TEST, tmp_path / "knee", scheduler="synchronous", progress=False)
     assert s2["sweep"]["n_skipped"] == s2["sweep"]["n_tasks"]

@@ -249,7 +249,8 @@ def test_sweep_writes_every_output_and_a_finite_fit(sweep, study_config):
     zero = table[(table["sigma_u_nm"] == 0.0)]
     zero = zero[(zero["scale"] == "main") | (zero["fidelity"] == "full")]
     assert len(zero) == 4
-    assert zero["delay_err_tile_chi2_reduced"].between(0.5, 2.0).all(), zero
+    for m in ("tile", "grid"):
+        assert zero[f"delay_err_{m}_chi2_reduced"].between(0.5, 2.0).all(), zero
     # The added error is what was asked: RMS of the cubic form over the FoR offsets, and unit
     # RMS of the random field times σ_u over the observed offsets (within the sampling).
     rnd = main[(main["form"] == "random") & (main["sigma_u_nm"] > 0)]
