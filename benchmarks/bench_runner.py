@@ -67,13 +67,18 @@ def main() -> None:
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--payload", type=int, default=2200, help="characters of padding per task")
     ap.add_argument("--out", default="benchmarks/runner_results.json")
+    ap.add_argument(
+        "--shapes",
+        default="20x0.5,200x0.5,100x2",
+        help="runs as N_TASKSxSLEEP_S, comma-separated (three or more for the fit)",
+    )
     args = ap.parse_args()
-    shapes = [(20, 0.5), (200, 0.5), (100, 2.0)]
+    shapes = [(int(n), float(t)) for n, t in (x.split("x") for x in args.shapes.split(","))]
     with tempfile.TemporaryDirectory(prefix="bench_runner_") as tmp:
         rows = [run_shape(n, s, args.workers, args.payload, Path(tmp)) for n, s in shapes]
     a = np.array([[1.0, r["n_tasks"], r["wall_s"]] for r in rows])
     y = np.array([r["driver_cpu_s"] for r in rows])
-    coef = np.linalg.lstsq(a, y, rcond=None)[0]
+    coef = np.linalg.lstsq(a, y, rcond=None)[0] if len(rows) >= 3 else np.full(3, np.nan)
     for r in rows:
         print(
             f"{r['n_tasks']:4d} tasks of {r['sleep_s']} s: wall {r['wall_s']:6.1f} s "

@@ -21,7 +21,9 @@ Contract and choices (the lead copies these into docs/model.md)
 - *Workers write their own parts* and return only ``(path, sha256, n_rows, size)``; tables never
   travel through the scheduler.  Workers therefore need the run directory on a shared file system
   when an external cluster spans several hosts.
-- *The manifest is the record.*  Only the driver writes it, once per completed task.  A part is
+- *The manifest is the record.*  Only the driver writes it (compact JSON), as tasks complete,
+  at most once per ``manifest_interval_s`` and never sooner after a rewrite than
+  ``REWRITE_SPACING`` times that rewrite's duration, and always at the end.  A part is
   reused on a rerun only if the manifest records it with the current fingerprint and the same task
   spec, its size and SHA-256 match, its row count matches the Parquet footer, and the provenance in
   its own Parquet metadata names the same fingerprint and task.  Anything else (missing, corrupt,
@@ -752,8 +754,16 @@ def _load_manifest(run_dir: Path) -> dict | None:
     return data
 
 
+#: A manifest rewrite waits at least this many times as long as the previous one took, so the
+#: rewrites cost at most ~1/REWRITE_SPACING of the driver's time however large the manifest
+#: (a nominal campaign's, 674 tasks, is ~3.5 MB: ~60 ms per rewrite, so one every ~3 s).
+REWRITE_SPACING = 50.0
+
+
 def _save_manifest(run_dir: Path, manifest: Mapping[str, Any]) -> None:
-    text = json.dumps(manifest, indent=1, sort_keys=True, allow_nan=False) + "\n"
+    # Compact separators and no indent: json's C encoder (an indent selects the pure-Python
+    # one, ~4x slower on a campaign's manifest).  `python -m json.tool` reads it for a human.
+    text = json.dumps(manifest, sort_keys=True, separators=(",", ":"), allow_nan=False) + "\n"
     _atomic_write_bytes(run_dir / MANIFEST_NAME, text.encode("utf-8"))
 
 
@@ -904,7 +914,8 @@ def run_tasks(
     desc : str
         Label of the progress bar.
     manifest_interval_s : float
-        Least time between two manifest rewrites while tasks complete, s; the manifest is
+        Least time between two manifest rewrites while tasks complete, s (longer when a
+        rewrite is slow: at least :data:`REWRITE_SPACING` times its duration); the manifest is
         always written when the run ends or stops.  Parts finished but not yet recorded when
         the driver is killed are redone.
 
@@ -1057,14 +1068,20 @@ class _Recorder:
         self.run_dir, self.manifest, self.n_specs = run_dir, manifest, n_specs
         self.parts = manifest["parts"]
         self.fp_sha, self.interval_s = fp_sha, interval_s
+        self.gap_s = interval_s
         self.t, self.dirty = -math.inf, False
 
     def save(self, force: bool) -> None:
         now = time.monotonic()
-        if self.dirty and (force or now - self.t >= self.interval_s):
+        if self.dirty and (force or now - self.t >= self.gap_s):
             self.manifest["complete"] = len(self.parts) == self.n_specs
             _save_manifest(self.run_dir, self.manifest)
-            self.t, self.dirty = now, False
+            done = time.monotonic()
+            # The next rewrite waits REWRITE_SPACING times as long as this one took, so a
+            # large manifest does not keep the driver busy (it shares the cores with the
+            # workers): measured, a 674-task campaign's rewrites took 13 % of a core at 1 s.
+            self.gap_s = max(self.interval_s, REWRITE_SPACING * (done - now))
+            self.t, self.dirty = done, False
 
     def record(self, rec: Mapping[str, Any], task: TaskSpec) -> None:
         path = self.run_dir / rec["path"]

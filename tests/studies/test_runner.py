@@ -566,3 +566,32 @@ def test_progress_bar_counts_skipped_and_run_tasks(tmp_path, reference, capsys):
     # The bar starts at the 2 skipped tasks and ends at 6/6.
     assert "tiles:  33%" in err
     assert f"{N_TASKS}/{N_TASKS}" in err
+
+
+def test_slow_manifest_rewrites_are_spaced_by_their_own_duration(tmp_path, monkeypatch):
+    """A rewrite that takes d seconds is not followed by another within REWRITE_SPACING · d,
+    whatever the configured interval; a forced save (the end of a run) is always written."""
+    writes = []
+
+    def slow_save(run_dir, manifest):
+        writes.append(time.monotonic())
+        time.sleep(0.02)
+
+    monkeypatch.setattr(runner, "_save_manifest", slow_save)
+    rec = runner._Recorder(tmp_path, {"parts": {}}, n_specs=10, fp_sha="x", interval_s=0.0)
+    t_end = time.monotonic() + 0.5
+    while time.monotonic() < t_end:
+        rec.dirty = True
+        rec.save(force=False)
+        time.sleep(0.001)
+    # 0.02 s per rewrite × 50 = at least 1 s between rewrites: one in half a second (with no
+    # spacing there would be ~25).
+    assert len(writes) == 1
+    rec.dirty = True
+    rec.save(force=True)
+    assert len(writes) == 2
+    # The manifest is compact JSON that round-trips.
+    monkeypatch.undo()
+    runner._save_manifest(tmp_path, {"b": [1, 2], "a": {"x": 1.5}})
+    text = (tmp_path / MANIFEST_NAME).read_text()
+    assert text == '{"a":{"x":1.5},"b":[1,2]}\n' and json.loads(text)["b"] == [1, 2]
