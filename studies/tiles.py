@@ -20,15 +20,36 @@ import pandas as pd
 __all__ = ["tile_fit_residuals", "tile_projection", "delay_chi2_after_tiles"]
 
 
+def _per_tile_wls(err, sigma_m, tile_id, a) -> tuple[np.ndarray, np.ndarray, int]:
+    """Residuals of ``err`` after a weighted least-squares fit on the columns ``a [N, p]`` tile
+    by tile (weights 1/σ²); tiles with p observations or fewer are left out (NaN).  Returns
+    (residuals, used, degrees of freedom of the used rows)."""
+    err = np.asarray(err, np.float64)
+    p = a.shape[1]
+    w = 1.0 / np.asarray(sigma_m, np.float64) ** 2
+    tiles, inv = np.unique(np.asarray(tile_id), return_inverse=True)
+    normal = np.zeros((len(tiles), p, p))
+    np.add.at(normal, inv, w[:, None, None] * a[:, :, None] * a[:, None, :])
+    rhs = np.zeros((len(tiles), p))
+    np.add.at(rhs, inv, (w * err)[:, None] * a)
+    fitted = np.bincount(inv, minlength=len(tiles)) > p
+    coef = np.zeros((len(tiles), p))
+    coef[fitted] = np.linalg.solve(normal[fitted], rhs[fitted][..., None])[..., 0]
+    used = fitted[inv]
+    resid = np.where(used, err - np.einsum("ij,ij->i", a, coef[inv]), np.nan)
+    return resid, used, int(used.sum() - p * fitted.sum())
+
+
 def tile_fit_residuals(
     err_m: np.ndarray, sigma_m: np.ndarray, tile_id: np.ndarray, s_true: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray, int]:
-    """Residuals of delay errors after each tile's four grid parameters are fitted away.
+    """Residuals of delay errors after each tile's offset and full baseline error are fitted away.
 
-    A tile's delays carry a constant C (zero points) and the baseline error δB·S, which the
-    grid fit solves for; what remains is the noise the catalog sees.  Per tile, weighted least
-    squares of ``err_m`` on [1, S_x, S_y, S_z]; tiles with four observations or fewer (no
-    residual degree of freedom) are left out.
+    A tile's delays carry a constant C (zero points) and the baseline error δB·S.  Per tile,
+    weighted least squares of ``err_m`` on [1, S_x, S_y, S_z] (4 parameters: the grid fit's
+    offset and two rotations, :func:`tile_projection`, plus a baseline-length change, which the
+    grid fit does not free per tile); tiles with four observations or fewer (no residual degree
+    of freedom) are left out.
 
     Parameters
     ----------
@@ -52,19 +73,7 @@ def tile_fit_residuals(
     """
     err = np.asarray(err_m, np.float64)
     a = np.column_stack([np.ones(len(err)), np.asarray(s_true, np.float64)])  # [N, 4]
-    w = 1.0 / np.asarray(sigma_m, np.float64) ** 2
-    tiles, inv = np.unique(np.asarray(tile_id), return_inverse=True)
-    n_tiles = len(tiles)
-    normal = np.zeros((n_tiles, 4, 4))
-    np.add.at(normal, inv, w[:, None, None] * a[:, :, None] * a[:, None, :])
-    rhs = np.zeros((n_tiles, 4))
-    np.add.at(rhs, inv, (w * err)[:, None] * a)
-    fitted = np.bincount(inv, minlength=n_tiles) > 4
-    coef = np.zeros((n_tiles, 4))
-    coef[fitted] = np.linalg.solve(normal[fitted], rhs[fitted][..., None])[..., 0]
-    used = fitted[inv]
-    resid = np.where(used, err - np.einsum("ij,ij->i", a, coef[inv]), np.nan)
-    return resid, used, int(used.sum() - 4 * fitted.sum())
+    return _per_tile_wls(err, sigma_m, tile_id, a)
 
 
 def tile_projection(
@@ -91,24 +100,19 @@ def tile_projection(
     ndarray[N]
         The residual of each observation after its tile's fit (NaN in tiles of three or fewer).
     """
+    return _per_tile_wls(err, sigma_m, tile_id, _grid_tile_columns(obs))[0]
+
+
+def _grid_tile_columns(obs: pd.DataFrame) -> np.ndarray:
+    """Partials [N, 3] of the grid fit's tile model: the offset, then (ω × B)·s for ω along ŷ
+    and ẑ of the tile (from the observations' ``breg_*``, ``boresight_*``, ``star_*``)."""
     B = obs[["breg_x_m", "breg_y_m", "breg_z_m"]].to_numpy(np.float64)
     z = obs[["boresight_x", "boresight_y", "boresight_z"]].to_numpy(np.float64)
     s = obs[["star_x", "star_y", "star_z"]].to_numpy(np.float64)
-    x = B / np.linalg.norm(B, axis=1)[:, None]
-    y = np.cross(z, x)
-    a = np.column_stack(
-        [np.ones(len(err)), np.sum(np.cross(y, B) * s, 1), np.sum(np.cross(z, B) * s, 1)]
+    y = np.cross(z, B / np.linalg.norm(B, axis=1)[:, None])
+    return np.column_stack(
+        [np.ones(len(B)), np.sum(np.cross(y, B) * s, 1), np.sum(np.cross(z, B) * s, 1)]
     )
-    w = 1.0 / np.asarray(sigma_m, np.float64) ** 2
-    tiles, inv = np.unique(np.asarray(tile_id), return_inverse=True)
-    normal = np.zeros((len(tiles), 3, 3))
-    np.add.at(normal, inv, w[:, None, None] * a[:, :, None] * a[:, None, :])
-    rhs = np.zeros((len(tiles), 3))
-    np.add.at(rhs, inv, (w * err)[:, None] * a)
-    ok = np.bincount(inv, minlength=len(tiles)) > 3
-    coef = np.zeros((len(tiles), 3))
-    coef[ok] = np.linalg.solve(normal[ok], rhs[ok][..., None])[..., 0]
-    return np.where(ok[inv], err - np.einsum("ij,ij->i", a, coef[inv]), np.nan)
 
 
 def delay_chi2_after_tiles(
@@ -149,9 +153,7 @@ def delay_chi2_after_tiles(
     rows = obs_true.iloc[pos].reset_index(drop=True)
     err = delays["delay_m"].to_numpy() - delays["true_delay_m"].to_numpy()
     sigma, tile = delays["sigma_m"].to_numpy(), delays["tile_id"].to_numpy()
-    r_grid = tile_projection(err, sigma, tile, rows)
-    used_grid = np.isfinite(r_grid)
-    dof_grid = int(used_grid.sum()) - 3 * len(np.unique(tile[used_grid]))
+    r_grid, used_grid, dof_grid = _per_tile_wls(err, sigma, tile, _grid_tile_columns(rows))
     r_tile, used_tile, dof_tile = tile_fit_residuals(
         err, sigma, tile, rows[["star_x", "star_y", "star_z"]].to_numpy()
     )
