@@ -35,6 +35,7 @@ from fullsim.whpert import (
     gauge_errors_mapped,
     gauge_metrology,
     line_metrology,
+    mapped_white_factor,
 )
 
 __all__ = ["simulate_batch_fast", "fast_steps"]
@@ -58,15 +59,18 @@ def fast_steps(cfg: Config) -> tuple[int, int, int]:
 CHUNK_STEPS = 50
 
 
-def _chunk(su, gen, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max):
+def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, clos_max):
     """GEN, PERT and DP for the k steps from ``j0`` (normals ``z[name] [B, k, ...]``, walks
-    ``walk`` from :func:`_block_walk`); returns the regularised delay of every step of the
-    chunk and its true value ``[B, k]``, and raises ``clos_max`` in place.
+    ``walk`` from :func:`_block_walk`, ``white`` = (R of :func:`fullsim.whpert.mapped_white_factor`,
+    the first step's 38 gauge normals ``[B, 38]`` or None after the first chunk)); returns the
+    regularised delay of every step of the chunk and its true value ``[B, k]``, and raises
+    ``clos_max`` in place.
 
     The first step of an observation is solved from explicit gauge lengths; every later step
     takes them mapped by DP's linear map (:meth:`fullsim.dp.Processing.gauge_map`), applied to
     each part of the measurement separately (the truth's tabulated sinusoids in GEN, the white
-    errors and the walks in WHPERT): no ``[B, k, 38]`` gauge array is formed.
+    errors and the walks in WHPERT): no ``[B, k, 38]`` gauge array is formed, and the white
+    errors are drawn in the map's own dimension (``z["gauge_mapped"] [B, k, r]``, r = 17).
     """
     walk_lines, walk_gauges, walk_first = walk
     k = walk_lines.shape[1]
@@ -78,17 +82,18 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, sig_wl, scale: float, clos_max
         su, g.delay_m[..., :3], g.roll_rad, walk_lines, z["line"], z["roll"], white_scale=scale
     )
     guides = line_meas[..., 1:] + sig_wl[:, None, 1:] * z["white_light"][..., 1:]
+    white_factor, z_gauge0 = white
     first = 1 if proc.first else 0
     if first:
         gauge0 = gauge_metrology(
-            su, gen(j0, 1).gauge_m[:, 0], walk_first, z["gauge"][:, 0], white_scale=scale
+            su, gen(j0, 1).gauge_m[:, 0], walk_first, z_gauge0, white_scale=scale
         )
         d_exp[:, 0], closure = proc.step(gauge0, guides[:, 0], roll_meas[:, 0])
         torch.maximum(clos_max, closure, out=clos_max)
     if k > first:
         s = slice(first, k)
         gauges = g.gauge_m[:, s] + gauge_errors_mapped(
-            su, gauge_map, walk_gauges[:, s], z["gauge"][:, s], white_scale=scale
+            su, white_factor, walk_gauges[:, s], z["gauge_mapped"][:, s], white_scale=scale
         )
         d_exp[:, s], closure = proc.step_block(gauges, guides[:, s], roll_meas[:, s])
         torch.maximum(clos_max, closure.max(dim=1).values, out=clos_max)
@@ -206,9 +211,17 @@ def simulate_batch_fast(
     per_block = chunk * max(1, 1000 // (chunk * tau))
     nz = su.noise
     gen = BlockGen(su.static, n_steps, su.geometry)
+    # The gauges' white errors reach DP only through its map W: the first step's 38 explicit
+    # normals come from the stream "gauge", every step's r mapped ones from "gauge_mapped"
+    # (σ w R has the law of σ z W exactly; row 0 of the first block is drawn and not used).
+    white_factor = mapped_white_factor(proc.gauge_map())[1]
+    z_gauge0 = nz.draw("gauge", (N_GAUGE,))
     for j0 in range(0, n_steps, per_block):
         k = min(per_block, n_steps - j0)
-        z = {name: nz.draw(name, (k, n)) for name, n in (("gauge", N_GAUGE), ("line", N_LINES))}
+        z = {
+            "gauge_mapped": nz.draw("gauge_mapped", (k, white_factor.shape[0])),
+            "line": nz.draw("line", (k, N_LINES)),
+        }
         z["roll"] = nz.draw("roll", (k,))
         z["white_light"] = nz.draw("white_light", (k, 3))
         z_walk = nz.draw("walk", (-(-k // knot), N_WALK))
@@ -218,8 +231,9 @@ def simulate_batch_fast(
         for c0 in range(0, k, chunk):
             sl = slice(c0, min(c0 + chunk, k))
             walk = (lines[:, sl], gauges[:, sl], first if j0 + c0 == 0 else None)
+            white = (white_factor, z_gauge0 if j0 + c0 == 0 else None)
             d, t = _chunk(su, gen, proc, j0 + c0, {n: v[:, sl] for n, v in z.items()}, walk,
-                          sig_wl, scale, clos_max)  # fmt: skip
+                          white, sig_wl, scale, clos_max)  # fmt: skip
             a = max(0, lead - j0 - c0)  # integration steps of the chunk start here
             if a < d.shape[1]:
                 out = slice(j0 + c0 + a - lead, j0 + sl.stop - lead)

@@ -49,6 +49,7 @@ __all__ = [
     "gauge_metrology",
     "line_metrology",
     "gauge_errors_mapped",
+    "mapped_white_factor",
     "ObsNoise",
     "delay_line_zero_points_m",
     "walk_anchors",
@@ -384,33 +385,76 @@ def line_metrology(
     return line, roll_true_rad + roll_sigma * z_roll
 
 
+def mapped_white_factor(gauge_map: Tensor) -> tuple[Tensor, Tensor]:
+    """The law of the mapped gauge white errors in its own dimension (the surrogate, model §12).
+
+    Mapped by W = ``gauge_map`` ``[38, P]``, white gauge errors σ z (z ~ N(0, I₃₈)) become
+    σ z W, a Gaussian of covariance σ² WᵀW and rank r (W's nonzero columns).  With the thin QR
+    factorisation of those columns, W = Q R (Q ``[38, r]`` orthonormal, R upper triangular),
+    WᵀW = RᵀR, so σ w R with w ~ N(0, I_r) has exactly the same law: r normals per step
+    instead of 38, and a K = r product instead of K = 38.
+
+    Parameters
+    ----------
+    gauge_map : Tensor[38, P]
+        DP's linear map of the gauges (:meth:`fullsim.dp.Processing.gauge_map`); its zero
+        columns (padding) stay zero in the factor.
+
+    Returns
+    -------
+    q : Tensor[38, r]
+        Orthonormal columns: z = w Qᵀ lifts mapped normals to 38 gauges with z W = w R (used
+        by the step-by-step test reference to feed the same errors through explicit gauges).
+    factor : Tensor[r, P]
+        R, scattered back to W's columns.
+
+    Raises
+    ------
+    ValueError
+        If W's nonzero columns are not linearly independent (the factor would not be
+        triangular with a nonzero diagonal; not the case for any geometry the model allows).
+    """
+    used = gauge_map.abs().amax(dim=0) > 0.0
+    q, r = torch.linalg.qr(gauge_map[:, used])
+    diag = r.diagonal().abs()
+    if not float(diag.min()) > 1e-9 * float(diag.max()):
+        raise ValueError(
+            "the gauge map's columns are linearly dependent (|diag R| from "
+            f"{float(diag.min()):.3e} to {float(diag.max()):.3e}): no reduced white-error factor"
+        )
+    factor = gauge_map.new_zeros(r.shape[0], gauge_map.shape[1])
+    factor[:, used] = r
+    return q, factor
+
+
 def gauge_errors_mapped(
-    setup: BatchSetup, gauge_map: Tensor, walk_mapped_m: Tensor, z_gauge: Tensor, white_scale: float
-) -> Tensor:
-    """The gauge part of :func:`metrology`'s errors (white and walk) under a linear map.
+    setup: BatchSetup, white_factor: Tensor, walk_mapped_m: Tensor, w_gauge: Tensor,
+    white_scale: float,
+) -> Tensor:  # fmt: skip
+    """The gauge part of :func:`metrology`'s errors (white and walk) under DP's linear map.
 
     Parameters
     ----------
     setup : fullsim.batch.BatchSetup
-    gauge_map : Tensor[38, P]
-        The map (:meth:`fullsim.dp.Processing.gauge_map`).
+    white_factor : Tensor[r, P]
+        R of :func:`mapped_white_factor`: the white errors σ z W are drawn as σ w R.
     walk_mapped_m : Tensor[B, k, P]
         The gauge walks of the steps, already mapped (a walk is linear between its knots, so
         it is mapped once per knot), m.
-    z_gauge : Tensor[B, k, 38]
-        Standard normals.
+    w_gauge : Tensor[B, k, r]
+        Standard normals (the stream ``gauge_mapped``).
     white_scale : float
         As in :func:`metrology`.
 
     Returns
     -------
     Tensor[B, k, P]
-        (σ_gauge · white_scale · z) @ gauge_map + walk_mapped_m, m; one batched product per
+        (σ_gauge · white_scale · w) @ R + walk_mapped_m, m; one batched product per
         observation, so no row depends on the batch size.
     """
     sigma = setup.cfg.errors.gauge_white_m * white_scale
-    mapped = (sigma * gauge_map).expand(z_gauge.shape[0], -1, -1)
-    return torch.baddbmm(walk_mapped_m, z_gauge, mapped)
+    mapped = (sigma * white_factor).expand(w_gauge.shape[0], -1, -1)
+    return torch.baddbmm(walk_mapped_m, w_gauge, mapped)
 
 
 def field_error_m(field_error, offset_az: np.ndarray, offset_el: np.ndarray) -> np.ndarray:

@@ -3,7 +3,8 @@
 One step at a time: GEN per step, DP's one-iteration tracking of the structure and attitude
 (``Processing.step``) from the step before.  ``tests/fastsim/test_block_equivalence.py`` holds
 :func:`fastsim.run.simulate_batch_fast`, whose blocks solve every step from the block's start,
-against this loop: the same random numbers, a different algorithm for the solutions.
+against this loop: the same random numbers (the gauges' mapped white errors lifted to 38
+gauges), a different algorithm for the solutions.
 
 The original module docstring follows.
 
@@ -36,7 +37,7 @@ from fullsim.batch import BatchResult, delay_table, prepare_batch
 from fullsim.dp import Processing, regularised_delay
 from fullsim.gen import gen_step
 from fullsim.mission.config import Config
-from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS, metrology
+from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, WALK_KNOT_MS, mapped_white_factor, metrology
 
 __all__ = ["simulate_batch_stepwise"]
 
@@ -113,9 +114,16 @@ def simulate_batch_stepwise(
     knot = max(1, WALK_KNOT_MS // tau)
     per_block = knot * max(1, 1000 // (knot * tau))
     nz = su.noise
+    # The block surrogate draws the gauges' white errors in DP's mapped space (w, r per step)
+    # after an explicit first step; here they are lifted to 38 gauges, z = w Qᵀ (z W = w R),
+    # so both loops measure the same mapped errors.
+    q = mapped_white_factor(proc.gauge_map())[0]
+    z_gauge0 = nz.draw("gauge", (N_GAUGE,))
     for j0 in range(0, n_steps, per_block):
         k = min(per_block, n_steps - j0)
-        z_gauge = nz.draw("gauge", (k, N_GAUGE))
+        z_gauge = nz.draw("gauge_mapped", (k, q.shape[1])) @ q.T
+        if j0 == 0:
+            z_gauge[:, 0] = z_gauge0
         z_line = nz.draw("line", (k, N_LINES))
         z_roll = nz.draw("roll", (k,))
         z_wl = nz.draw("white_light", (k, 3))

@@ -24,8 +24,9 @@ import fastsim.run
 from fastsim.law import WhiteLightLaw
 from fastsim.run import simulate_batch_fast
 from fullsim.batch import prepare_batch
+from fullsim.dp import Processing
 from fullsim.mission.sky import ARCSEC_RAD
-from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, metrology
+from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, mapped_white_factor, metrology
 
 N_SIGMA = 5.0
 SEED = 3
@@ -114,15 +115,19 @@ def test_metrology_walks_and_fixed_errors_not_scaled(batch):
 def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integration_s, n_steps):
     """simulate_batch_fast at τ: every step's metrology gets white_scale = 1/√τ and the white
     errors it produces from the surrogate's own normals have sd σ/√τ (12 rows × 105 or 41
-    steps: gauges ±1.6 % / ±2.6 %, delay lines ±5.8 % / ±9.2 %, roll ±10 % / ±16 %).
+    steps: delay lines ±5.8 % / ±9.2 %, roll ±10 % / ±16 %).
 
     The surrogate measures its gauges in two ways: the first step of an observation explicitly
-    (:func:`fullsim.whpert.gauge_metrology`), the later ones mapped by DP's linear map
-    (:func:`fullsim.whpert.gauge_errors_mapped`); the wrapper of the latter recovers the
-    explicit white errors by calling it with the identity map and no walk."""
+    (:func:`fullsim.whpert.gauge_metrology`: 12 × 38 errors of sd σ/√τ, ±17 %), the later ones
+    only as DP's linear map W sees them (:func:`fullsim.whpert.gauge_errors_mapped`, drawn in
+    the map's own 17 dimensions).  Those must be σ/√τ · z W with z ~ N(0, I₃₈), i.e. Gaussian
+    of covariance (σ²/τ) WᵀW: whitened by the Cholesky factor of WᵀW (computed here, not the
+    surrogate's QR factor), they must be unit normals, independent: every entry's sd within
+    ±1.7 % / ±2.7 %, and their sample covariance within 5/√n of the identity."""
     cfg, rt, ra, gm = batch
     cfg = cfg.with_overrides(fastsim={"step_ms": tau}, schedule={"integration_s": integration_s})
     seen = {"scale_gauge": [], "scale_line": [], "gauge": [], "line": [], "roll": []}
+    seen["mapped"], seen["map"] = [], []
     real_g, real_m, real_l = (
         fastsim.run.gauge_metrology, fastsim.run.gauge_errors_mapped, fastsim.run.line_metrology
     )  # fmt: skip
@@ -133,12 +138,13 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
         seen["gauge"].append((g - gauge_true - walk_m).numpy())
         return g
 
-    def spy_mapped(setup, gauge_map, walk_mapped, z_gauge, white_scale):
-        eye = torch.eye(N_GAUGE, dtype=torch.float64)
-        white = real_m(setup, eye, torch.zeros_like(z_gauge), z_gauge, white_scale=white_scale)
-        seen["scale_gauge"] += [white_scale] * z_gauge.shape[1]
-        seen["gauge"] += list(white.numpy().swapaxes(0, 1))
-        return real_m(setup, gauge_map, walk_mapped, z_gauge, white_scale=white_scale)
+    def spy_mapped(setup, white_factor, walk_mapped, w_gauge, white_scale):
+        out = real_m(setup, white_factor, walk_mapped, w_gauge, white_scale=white_scale)
+        seen["scale_gauge"] += [white_scale] * w_gauge.shape[1]
+        seen["mapped"].append((out - walk_mapped).flatten(0, 1).numpy())
+        if not seen["map"]:
+            seen["map"].append(Processing(setup, 1.0).gauge_map().numpy())
+        return out
 
     def spy_line(setup, line_m, roll_true, walk_m, z_line, z_roll, white_scale):
         ln, r = real_l(setup, line_m, roll_true, walk_m, z_line, z_roll, white_scale=white_scale)
@@ -158,3 +164,34 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
         np.testing.assert_allclose(seen[key], 1.0 / math.sqrt(tau), rtol=1e-15)
     for name, sd in _sigmas(cfg).items():
         _check_sd(np.stack(seen[name]), sd / math.sqrt(tau), (name, tau))
+    # The mapped gauge errors: whitened by chol(WᵀW) of the used (nonzero) columns of W.
+    w_map = seen["map"][0]
+    used = np.abs(w_map).max(axis=0) > 0.0
+    chol = np.linalg.cholesky(w_map[:, used].T @ w_map[:, used])
+    sd = _sigmas(cfg)["gauge"] / math.sqrt(tau)
+    mapped = np.concatenate(seen["mapped"])  # [n, P]
+    assert np.all(mapped[:, ~used] == 0.0)
+    u = np.linalg.solve(chol, mapped[:, used].T).T / sd  # [n, r], should be N(0, I)
+    _check_sd(u, 1.0, ("gauge mapped", tau))
+    cov = u.T @ u / len(u)
+    off = cov - np.diag(np.diag(cov))
+    assert np.abs(off).max() < N_SIGMA / math.sqrt(len(u)), (tau, np.abs(off).max(), len(u))
+
+
+def test_mapped_white_factor_has_the_law_of_the_38_gauges(batch):
+    """σ w R (w ~ N(0, I_r)) has the law of σ z W (z ~ N(0, I₃₈)) iff RᵀR = WᵀW: checked on
+    DP's real map (38 × 18, one zero column) to rounding, with Q R = W and Qᵀ Q = I (the
+    lift z = w Qᵀ of the test reference gives z W = w R); a map with dependent columns is
+    refused."""
+    cfg, rt, ra, _ = batch
+    w_map = Processing(_setup(cfg, rt, ra, 10), 1.0).gauge_map()
+    q, r = mapped_white_factor(w_map)
+    assert q.shape == (N_GAUGE, 17) and r.shape == (17, w_map.shape[1])
+    scale = float((w_map.T @ w_map).abs().max())
+    np.testing.assert_allclose(r.T @ r, w_map.T @ w_map, rtol=0, atol=1e-13 * scale)
+    np.testing.assert_allclose(q @ r, w_map, rtol=0, atol=1e-13 * float(w_map.abs().max()))
+    np.testing.assert_allclose(q.T @ q, torch.eye(17, dtype=torch.float64), rtol=0, atol=1e-13)
+    assert torch.all(r[:, w_map.abs().amax(0) == 0] == 0)
+    dependent = torch.cat([w_map[:, :3], w_map[:, :1] * 2.0], dim=1)
+    with pytest.raises(ValueError, match="linearly dependent"):
+        mapped_white_factor(dependent)
