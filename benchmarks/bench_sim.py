@@ -24,7 +24,7 @@ avoid, counted from the model (``--device cuda`` counts the same):
   millisecond: the sub-step phases of a cell come from one cosine by the addition theorem);
 - surrogate, per observation-step: its normals only (17 mapped gauge white errors, 3 delay
   lines, 1 roll, 3 white-light errors and 41 walk knots every 100 ms); the vibration sinusoids
-  can be advanced by recurrence and everything else is a few elementwise operations.  (Until
+  can be advanced by recurrence and everything else is a few elementwise operations.  (Before
   model 2026.12.5 the surrogate drew 38 gauge normals per step and the floor counted them:
   the gauges reach DP only through its 38 × 18 map of rank 17, whose law 17 normals give
   exactly, so the floor itself was lowered; a fraction of this floor is not comparable with
@@ -122,8 +122,9 @@ def floors_ns(cfg, prim: dict, tau_ms: float) -> dict:
         + 42 * prim["normal"]
         + 3 * cells * prim["cos"]
     )
-    # The surrogate's normals per step: 17 mapped gauge white errors (model 2026.12.5; 38
-    # before), 3 delay lines, 1 roll, 3 white light, and 41 walk channels per 100 ms knot.
+    # The surrogate's normals per step: 17 mapped gauge white errors (8 closure + 9 baseline
+    # directions of DP's map; model 2026.12.5, 38 before), 3 delay lines, 1 roll, 3 white
+    # light, and 41 walk channels per 100 ms knot.
     walk_per_step = 41.0 * tau_ms / 100.0 if tau_ms < 100 else 41.0
     fast = (17 + 3 + 1 + 3 + walk_per_step) * prim["normal"]
     return {"full_ns_per_obs_ms": full, "fast_ns_per_obs_step": fast}

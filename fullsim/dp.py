@@ -215,6 +215,29 @@ def _bilinear(s: Tensor, angles_rad: Tensor, b: Tensor) -> Tensor:
     return sx * (cb * vx + sb * bz) + uy * vy + uz * (cb * bz - sb * vx)
 
 
+def _canonical_basis(projector: Tensor, rank: int) -> Tensor:
+    """An orthonormal basis ``[M, rank]`` of a projector's range that depends only on the
+    projector, not on how it was decomposed.
+
+    A fixed generic set of directions E (E_ij = sin(0.618… · (i + 1)(j + 1)), the same on every
+    machine) is projected, Π E, and orthonormalised by the thin QR with R's diagonal made
+    positive: the unique such factor, so every LAPACK and device gives the same basis to
+    rounding.  Raises ``ValueError`` if Π E is rank-deficient (E not generic for this Π).
+    """
+    n = projector.shape[0]
+    i = torch.arange(1, n + 1, dtype=projector.dtype, device=projector.device)
+    j = torch.arange(1, rank + 1, dtype=projector.dtype, device=projector.device)
+    directions = torch.sin(0.6180339887498949 * i[:, None] * j[None, :])  # [M, rank]
+    q, r = torch.linalg.qr(projector @ directions)
+    diag = r.diagonal()
+    if not float(diag.abs().min()) > 1e-6 * float(diag.abs().max()):
+        raise ValueError(
+            f"the projected directions are rank-deficient (|diag R| {diag.abs().tolist()}): "
+            "no canonical basis of the residual space"
+        )
+    return q * torch.where(diag < 0.0, -1.0, 1.0).to(q.dtype)
+
+
 class Processing:
     """DP steps 1–4 (model §10) with their state: structure, baselines, attitude, d_expected.
 
@@ -292,9 +315,13 @@ class Processing:
         Tensor[M, M − 3N + 6 + 9 + 1]
             [U | Mₙ S | 0]: the post-fit residual enters only through its norm, |r P|² = r P Pᵀ rᵀ,
             and P Pᵀ has eigenvalues 1 (M − 3N + 6 = 8 of them: P is the projector onto the
-            residual space) and ~10⁻¹⁶ (rounding), so its unit eigenvectors U give
-            |r P| = |r U|; Mₙ S are the moves of the three baselines (S: x_end − x_start of
-            each, flattened row-major as ``[3, 3]``).
+            residual space) and ~10⁻¹⁶ (rounding), so an orthonormal basis U of its range gives
+            |r P| = |r U| (to the eigenvalues' spread about 1, ~5 × 10⁻¹² relative); Mₙ S are
+            the moves of the three baselines (S: x_end − x_start of each, flattened row-major as
+            ``[3, 3]``).  U is the unique basis of :func:`_canonical_basis`, not eigh's
+            eigenvectors: the eigenvalue-1 cluster is degenerate, so those are an arbitrary
+            rotation within it that differs between LAPACK builds and devices, and the
+            surrogate's white errors, drawn in the map's coordinates, would see it.
         """
         if self.state.gain.dim() != 2:
             raise ValueError("the block maps need the shared structure gain (no relinearize)")
@@ -306,7 +333,7 @@ class Processing:
             lin = lin + gain_t - (lin @ jac_t) @ gain_t
         n_gauge, n_coord = gain_t.shape
         post = torch.eye(n_gauge, dtype=x.dtype, device=x.device) - lin @ jac_t
-        val, vec = torch.linalg.eigh(post @ post.T)
+        val = torch.linalg.eigvalsh(post @ post.T)
         n_resid = n_gauge - int(self.solver.n_unknowns)
         # Kept: 1 within ~5e-12 (the iterations' residual contraction); dropped: ~1e-15.
         if not (
@@ -317,7 +344,7 @@ class Processing:
                 "the structure iterations' residual map is not a projector here (eigenvalues "
                 f"of P Pᵀ: {val.tolist()}): the block form of DP does not apply"
             )
-        resid = vec[:, n_gauge - n_resid :] * torch.sqrt(val[n_gauge - n_resid :])
+        resid = _canonical_basis(post @ post.T, n_resid)
         # Baseline selector: B = x_end − x_start with the positions flattened as [N·3].
         sel = torch.zeros(n_coord // 3, 3, 3, 3, dtype=x.dtype, device=x.device)
         idx = torch.as_tensor(self.setup.geometry.baseline_array, device=x.device)

@@ -390,7 +390,8 @@ def mapped_white_factor(gauge_map: Tensor) -> tuple[Tensor, Tensor]:
 
     Mapped by W = ``gauge_map`` ``[38, P]``, white gauge errors σ z (z ~ N(0, I₃₈)) become
     σ z W, a Gaussian of covariance σ² WᵀW and rank r (W's nonzero columns).  With the thin QR
-    factorisation of those columns, W = Q R (Q ``[38, r]`` orthonormal, R upper triangular),
+    factorisation of those columns, W = Q R (Q ``[38, r]`` orthonormal, R upper triangular
+    with a positive diagonal, which makes it unique),
     WᵀW = RᵀR, so σ w R with w ~ N(0, I_r) has exactly the same law: r normals per step
     instead of 38, and a K = r product instead of K = 38.
 
@@ -416,6 +417,10 @@ def mapped_white_factor(gauge_map: Tensor) -> tuple[Tensor, Tensor]:
     """
     used = gauge_map.abs().amax(dim=0) > 0.0
     q, r = torch.linalg.qr(gauge_map[:, used])
+    # The thin QR of a full-rank matrix is unique once R's diagonal is positive: the signs are
+    # fixed here, so every LAPACK (CPU or CUDA) gives the same factor to rounding.
+    sign = torch.where(r.diagonal() < 0.0, -1.0, 1.0).to(r.dtype)
+    q, r = q * sign, r * sign[:, None]
     diag = r.diagonal().abs()
     if not float(diag.min()) > 1e-9 * float(diag.max()):
         raise ValueError(

@@ -4,7 +4,8 @@ One step at a time: GEN per step, DP's one-iteration tracking of the structure a
 (``Processing.step``) from the step before.  ``tests/fastsim/test_block_equivalence.py`` holds
 :func:`fastsim.run.simulate_batch_fast`, whose blocks solve every step from the block's start,
 against this loop: the same random numbers (the gauges' mapped white errors lifted to 38
-gauges), a different algorithm for the solutions.
+gauges, with an independent part where the map is blind), a different algorithm for the
+solutions.
 
 The original module docstring follows.
 
@@ -115,13 +116,18 @@ def simulate_batch_stepwise(
     per_block = knot * max(1, 1000 // (knot * tau))
     nz = su.noise
     # The block surrogate draws the gauges' white errors in DP's mapped space (w, r per step)
-    # after an explicit first step; here they are lifted to 38 gauges, z = w Qᵀ (z W = w R),
-    # so both loops measure the same mapped errors.
+    # after an explicit first step.  Here they are lifted to 38 gauges with an independent
+    # part in the 21 directions the map discards: z = w Qᵀ + v (I − Q Qᵀ), v ~ N(0, I₃₈) from
+    # a test-only stream, so z ~ N(0, I₃₈) exactly (as before the change) and z W = w R.  The
+    # explicit DP of this loop sees all 38 components, so the comparison also tests that the
+    # discarded directions do not matter.
     q = mapped_white_factor(proc.gauge_map())[0]
+    null = torch.eye(N_GAUGE, dtype=q.dtype, device=q.device) - q @ q.T
     z_gauge0 = nz.draw("gauge", (N_GAUGE,))
     for j0 in range(0, n_steps, per_block):
         k = min(per_block, n_steps - j0)
         z_gauge = nz.draw("gauge_mapped", (k, q.shape[1])) @ q.T
+        z_gauge = z_gauge + nz.draw("gauge_null", (k, N_GAUGE)) @ null
         if j0 == 0:
             z_gauge[:, 0] = z_gauge0
         z_line = nz.draw("line", (k, N_LINES))

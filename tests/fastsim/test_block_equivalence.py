@@ -78,3 +78,6 @@ def test_cpu_and_cuda_agree(config_test_scale, schedule_test_scale):
         gpu = simulate_batch_fast(cfg, 7, rt, ra, gm, device="cuda").delays
     np.testing.assert_allclose(gpu["delay_m"], cpu["delay_m"], rtol=0, atol=1e-13)
     np.testing.assert_allclose(gpu["sigma_m"], cpu["sigma_m"], rtol=1e-9, atol=0)
+    # The closure sees the mapped white errors in the map's coordinates: the same on both
+    # devices only because the map's residual basis is canonical (fullsim.dp._canonical_basis).
+    np.testing.assert_allclose(gpu["closure_max_m"], cpu["closure_max_m"], rtol=1e-9, atol=0)

@@ -24,7 +24,7 @@ import fastsim.run
 from fastsim.law import WhiteLightLaw
 from fastsim.run import simulate_batch_fast
 from fullsim.batch import prepare_batch
-from fullsim.dp import Processing
+from fullsim.dp import Processing, _canonical_basis
 from fullsim.mission.sky import ARCSEC_RAD
 from fullsim.whpert import N_GAUGE, N_LINES, N_WALK, mapped_white_factor, metrology
 
@@ -120,14 +120,17 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
     The surrogate measures its gauges in two ways: the first step of an observation explicitly
     (:func:`fullsim.whpert.gauge_metrology`: 12 × 38 errors of sd σ/√τ, ±17 %), the later ones
     only as DP's linear map W sees them (:func:`fullsim.whpert.gauge_errors_mapped`, drawn in
-    the map's own 17 dimensions).  Those must be σ/√τ · z W with z ~ N(0, I₃₈), i.e. Gaussian
-    of covariance (σ²/τ) WᵀW: whitened by the Cholesky factor of WᵀW (computed here, not the
-    surrogate's QR factor), they must be unit normals, independent: every entry's sd within
-    ±1.7 % / ±2.7 %, and their sample covariance within 5/√n of the identity."""
+    the map's own 17 dimensions).  Those must have the law of σ/√τ · z W with z ~ N(0, I₃₈),
+    a Gaussian of covariance (σ²/τ) WᵀW = (σ²/τ) L Lᵀ (L: the Cholesky factor of WᵀW over its
+    nonzero columns, computed here by numpy, not the surrogate's QR).  Checked exactly: every
+    step's mapped errors equal σ/√τ · w Lᵀ for the normals w it was handed, to rounding; and
+    the w are unit normals, independent: each of the 17 components' sd within 5/√(2n)
+    (n = 12 × 104 or 12 × 40 steps: ±10 % / ±16 %), every correlation within 5/√n (0.14 /
+    0.23; with 136 pairs the false-alarm rate is ~10⁻⁴, and the seeds are fixed)."""
     cfg, rt, ra, gm = batch
     cfg = cfg.with_overrides(fastsim={"step_ms": tau}, schedule={"integration_s": integration_s})
-    seen = {"scale_gauge": [], "scale_line": [], "gauge": [], "line": [], "roll": []}
-    seen["mapped"], seen["map"] = [], []
+    seen = {"scale_gauge": [], "scale_line": [], "gauge": [], "line": [], "roll": [],
+            "mapped": [], "w": [], "map": []}  # fmt: skip
     real_g, real_m, real_l = (
         fastsim.run.gauge_metrology, fastsim.run.gauge_errors_mapped, fastsim.run.line_metrology
     )  # fmt: skip
@@ -142,7 +145,8 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
         out = real_m(setup, white_factor, walk_mapped, w_gauge, white_scale=white_scale)
         seen["scale_gauge"] += [white_scale] * w_gauge.shape[1]
         seen["mapped"].append((out - walk_mapped).flatten(0, 1).numpy())
-        if not seen["map"]:
+        seen["w"].append(w_gauge.flatten(0, 1).numpy())
+        if not seen["map"]:  # the map that defines the law: DP's own, built afresh
             seen["map"].append(Processing(setup, 1.0).gauge_map().numpy())
         return out
 
@@ -164,25 +168,29 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
         np.testing.assert_allclose(seen[key], 1.0 / math.sqrt(tau), rtol=1e-15)
     for name, sd in _sigmas(cfg).items():
         _check_sd(np.stack(seen[name]), sd / math.sqrt(tau), (name, tau))
-    # The mapped gauge errors: whitened by chol(WᵀW) of the used (nonzero) columns of W.
+    # The mapped gauge errors: exactly σ/√τ · w Lᵀ, L = chol(WᵀW) over W's nonzero columns.
     w_map = seen["map"][0]
     used = np.abs(w_map).max(axis=0) > 0.0
     chol = np.linalg.cholesky(w_map[:, used].T @ w_map[:, used])
     sd = _sigmas(cfg)["gauge"] / math.sqrt(tau)
-    mapped = np.concatenate(seen["mapped"])  # [n, P]
+    mapped, w = np.concatenate(seen["mapped"]), np.concatenate(seen["w"])  # [n, P], [n, r]
+    assert w.shape[1] == int(used.sum()) == 17
     assert np.all(mapped[:, ~used] == 0.0)
-    u = np.linalg.solve(chol, mapped[:, used].T).T / sd  # [n, r], should be N(0, I)
-    _check_sd(u, 1.0, ("gauge mapped", tau))
-    cov = u.T @ u / len(u)
-    off = cov - np.diag(np.diag(cov))
-    assert np.abs(off).max() < N_SIGMA / math.sqrt(len(u)), (tau, np.abs(off).max(), len(u))
+    expect = sd * (w @ chol.T)
+    np.testing.assert_allclose(mapped[:, used], expect, rtol=0, atol=1e-12 * np.abs(expect).max())
+    # ... and the normals handed in are unit, independent normals, component by component.
+    for c in range(w.shape[1]):
+        _check_sd(w[:, c], 1.0, ("gauge mapped component", c, tau))
+    corr = np.corrcoef(w, rowvar=False)
+    off = corr - np.eye(w.shape[1])
+    assert np.abs(off).max() < N_SIGMA / math.sqrt(len(w)), (tau, np.abs(off).max(), len(w))
 
 
 def test_mapped_white_factor_has_the_law_of_the_38_gauges(batch):
     """σ w R (w ~ N(0, I_r)) has the law of σ z W (z ~ N(0, I₃₈)) iff RᵀR = WᵀW: checked on
     DP's real map (38 × 18, one zero column) to rounding, with Q R = W and Qᵀ Q = I (the
-    lift z = w Qᵀ of the test reference gives z W = w R); a map with dependent columns is
-    refused."""
+    lift z = w Qᵀ of the test reference gives z W = w R) and R's diagonal positive (the unique
+    factor, so CPU and CUDA draw the same errors); a map with dependent columns is refused."""
     cfg, rt, ra, _ = batch
     w_map = Processing(_setup(cfg, rt, ra, 10), 1.0).gauge_map()
     q, r = mapped_white_factor(w_map)
@@ -192,6 +200,21 @@ def test_mapped_white_factor_has_the_law_of_the_38_gauges(batch):
     np.testing.assert_allclose(q @ r, w_map, rtol=0, atol=1e-13 * float(w_map.abs().max()))
     np.testing.assert_allclose(q.T @ q, torch.eye(17, dtype=torch.float64), rtol=0, atol=1e-13)
     assert torch.all(r[:, w_map.abs().amax(0) == 0] == 0)
+    assert torch.all(r.diagonal() > 0)  # the unique factor, whatever the LAPACK
     dependent = torch.cat([w_map[:, :3], w_map[:, :1] * 2.0], dim=1)
     with pytest.raises(ValueError, match="linearly dependent"):
         mapped_white_factor(dependent)
+
+
+def test_residual_basis_does_not_depend_on_the_decomposition():
+    """DP's map takes the residual space's basis from the projector alone
+    (:func:`fullsim.dp._canonical_basis`): two orthonormal bases U and U O of one 8-dimensional
+    space (O orthogonal, as two eigensolvers may return for a degenerate eigenvalue) give the
+    same basis to rounding, orthonormal and inside the space.  Planted: a random space of R³⁸."""
+    rng = np.random.default_rng(11)
+    u = np.linalg.qr(rng.standard_normal((N_GAUGE, 8)))[0]
+    o = np.linalg.qr(rng.standard_normal((8, 8)))[0]
+    bases = [_canonical_basis(torch.from_numpy(b @ b.T), 8).numpy() for b in (u, u @ o)]
+    np.testing.assert_allclose(bases[0], bases[1], rtol=0, atol=1e-13)
+    np.testing.assert_allclose(bases[0].T @ bases[0], np.eye(8), rtol=0, atol=1e-13)
+    np.testing.assert_allclose(u @ (u.T @ bases[0]), bases[0], rtol=0, atol=1e-13)
