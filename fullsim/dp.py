@@ -333,7 +333,8 @@ class Processing:
             lin = lin + gain_t - (lin @ jac_t) @ gain_t
         n_gauge, n_coord = gain_t.shape
         post = torch.eye(n_gauge, dtype=x.dtype, device=x.device) - lin @ jac_t
-        val = torch.linalg.eigvalsh(post @ post.T)
+        projector = post @ post.T
+        val = torch.linalg.eigvalsh(projector)
         n_resid = n_gauge - int(self.solver.n_unknowns)
         # Kept: 1 within ~5e-12 (the iterations' residual contraction); dropped: ~1e-15.
         if not (
@@ -344,7 +345,7 @@ class Processing:
                 "the structure iterations' residual map is not a projector here (eigenvalues "
                 f"of P Pᵀ: {val.tolist()}): the block form of DP does not apply"
             )
-        resid = _canonical_basis(post @ post.T, n_resid)
+        resid = _canonical_basis(projector, n_resid)
         # Baseline selector: B = x_end − x_start with the positions flattened as [N·3].
         sel = torch.zeros(n_coord // 3, 3, 3, 3, dtype=x.dtype, device=x.device)
         idx = torch.as_tensor(self.setup.geometry.baseline_array, device=x.device)
