@@ -180,9 +180,12 @@ def run_gridfit(
         that is not connected, ...), before anything is written.
     """
     from fullsim.mission.io import provenance
+    from fullsim.mission.lazy import prefetch_imports
 
     t0 = time.perf_counter()
     check_out_dir(out_dir, "gridfit", force)
+    # The writers' libraries load on the other core while the solution is computed.
+    prefetch_imports(["matplotlib.figure", "matplotlib.backends.backend_agg", "astropy.table"])
     sched, cfg, seed, t_ref_s = _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config,
                                         seed, baseline_length)  # fmt: skip
     tiles_true = None

@@ -38,8 +38,11 @@ def plot_errors(path: str | Path, cat: pd.DataFrame, title: str = "") -> Path:
         ``path``.
     """
     path = Path(path)
-    fig = Figure(figsize=(15, 8.5), layout="constrained")
+    fig = Figure(figsize=(15, 8.5))
     FigureCanvasAgg(fig)
+    # A fixed layout: matplotlib's constrained layout measured every tick label of the six
+    # panels twice and took half of this function's time (~1 s of the grid fit's command).
+    fig.subplots_adjust(left=0.035, right=0.99, bottom=0.065, top=0.92, wspace=0.14, hspace=0.22)
     lon = np.mod(cat["lon_rad"].to_numpy() + np.pi, 2 * np.pi) - np.pi
     lat = cat["lat_rad"].to_numpy()
     maps = [
@@ -52,10 +55,10 @@ def plot_errors(path: str | Path, cat: pd.DataFrame, title: str = "") -> Path:
         v = cat[col].to_numpy()
         lim = float(np.nanpercentile(np.abs(v), 98)) or 1.0
         sc = ax.scatter(-lon, lat, c=v, s=6, cmap="coolwarm", vmin=-lim, vmax=lim)
-        ax.set_title(label, fontsize=10)
+        ax.set_title(label, fontsize=10, pad=14)  # above the top latitude labels
         ax.grid(True, alpha=0.3)
         ax.set_xticklabels([])
-        fig.colorbar(sc, ax=ax, orientation="horizontal", shrink=0.7, pad=0.04)
+        fig.colorbar(sc, ax=ax, orientation="horizontal", shrink=0.7, pad=0.07)
     hists = [
         (["err_lon_uas", "err_lat_uas"], ["sigma_lon_uas", "sigma_lat_uas"], "positions"),
         (

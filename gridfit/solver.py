@@ -83,6 +83,21 @@ STAR_COLUMNS = ("lon", "lat", "pm_lon", "pm_lat", "plx")
 #: A chord step (the last factorisation reused) must shrink the largest update at least this much,
 #: else the next step factorises again.
 CHORD_CONTRACTION = 0.1
+#: The formal errors reuse the last factorisation (at the final weights) when the solution has
+#: moved less than this since its linearisation point: the partials then differ by < 5e-10
+#: relative (100 µas = 4.8e-10 rad), far below any digit the formal errors are quoted to; else
+#: the converged state is factorised once more.
+FORMAL_REUSE_UAS = 100.0
+#: The excess-noise cycles stop when a new estimate of ε moves by less than this, relative:
+#: the weights, the solution and its factorisation are then those of an ε within this of the
+#: one the final residuals give (χ²/dof = 1 to ~1e-7).
+EPS_SETTLED = 1e-6
+#: A cycle whose ε moved by more than this (relative) is iterated with the old factorisation
+#: (chord steps) to LOOSE_FACTOR × the tolerance only: the next ε depends on the solution to
+#: second order, and the weights will move again.  A smaller move factorises at the new
+#: weights, which are then final: that factorisation serves the formal errors too.
+EPS_FACTORISE_BELOW = 1e-2
+LOOSE_FACTOR = 100.0
 GAUGE_TEXT = (
     "no net rotation and no net spin relative to the a-priori catalog "
     "(six constraints, uniform weights over the {n} observed stars)"
@@ -577,6 +592,7 @@ class _Factorised:
     w_obs: np.ndarray  # [n_obs] the weights N was assembled with (1/m)
     border: dict  # the bordered system of the step that made it (formal errors, diagnostics)
     pairs: np.ndarray  # [n_u, 25] the 5×5 blocks of N per co-observed star pair (diagnostics)
+    moved_uas: float = 0.0  # Σ of the largest updates applied since its linearisation point
 
 
 @dataclass
@@ -622,10 +638,13 @@ def _solve(
     eps_m = 0.0
     if excess_noise and it.status == 0:
         eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid)
-    stale = it.F is not None and it.F.w_obs is not pb.w_obs  # weights changed since
-    if (it.status == 0 or stale) and (formal_errors or diagnostics):
+    F = it.F
+    stale = F is None or F.w_obs is not pb.w_obs  # no factorisation, or weights changed since
+    far = F is not None and F.moved_uas > FORMAL_REUSE_UAS
+    if (stale or (it.status == 0 and far)) and (formal_errors or diagnostics):
         # The formal errors are those of the converged state and the final weights: one
-        # factorisation there (its step, below the tolerance, is not applied).  A solution
+        # factorisation there (its step, below the tolerance, is not applied), unless the last
+        # one was made at these weights within FORMAL_REUSE_UAS of this state.  A solution
         # stopped at max_iterations keeps the matrix of its last factorised step instead.
         it.F = _step(pb, st, _linearise(pb, st), timings, None)[1]
         it.kinds.append("final")
@@ -691,29 +710,37 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resi
     """Alternate the excess-noise estimate and the weighted solution until ε settles.
 
     The residuals of a converged solution give ε; the solution is iterated again with weights
-    1/(σ² + ε²) from where it stands (a change of weights moves it little, so one or two
-    Gauss–Newton steps converge), and the cycle repeats until ε changes by < 1e-4 relative.
-    ``resid`` are the residuals of the converged state ``st`` (m).
+    1/(σ² + ε²) from where it stands, and the cycle repeats until a new estimate moves ε by
+    less than :data:`EPS_SETTLED` (relative).  ε is a fixed point that the cycles approach
+    fast (each moves it ~10⁻⁴ of the move before, on the nominal grid), and it depends on the
+    solution only to second order (χ² is stationary there), so a cycle whose ε moved by more
+    than :data:`EPS_FACTORISE_BELOW` is iterated with the old factorisation (chord steps) to a
+    loose tolerance only, and the first cycle with a smaller move factorises at its weights:
+    those are then final, and the formal errors read that factorisation (no other one at the
+    converged state).  ``resid`` are the residuals of the converged state ``st`` (m).
     """
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
     new = excess_noise_m(resid, sigma, dof)
     if new == 0.0:
         return 0.0, it  # χ² ≤ dof already: the weights and the factorisation stand
-    eps = 0.0
+    eps, loose = 0.0, False
     for cycle in range(8):
         if cycle > 0:  # the first estimate is that of the residuals given
             new = excess_noise_m(_residuals(pb, st), sigma, dof)
-        settled = abs(new - eps) <= 1e-4 * max(new, 1e-300)
-        eps = new
-        pb.w_obs = 1.0 / np.sqrt(sigma**2 + eps**2)
-        if settled or eps == 0.0:
+        move = abs(new - eps) / max(new, 1e-300)
+        if (move <= EPS_SETTLED and not loose) or new == 0.0:
+            # The weights, the solution and the factorisation stay those of ε (within
+            # EPS_SETTLED of the new estimate).
             break
+        if move > EPS_SETTLED:
+            eps = new
+            pb.w_obs = 1.0 / np.sqrt(sigma**2 + eps**2)
+        loose = move > EPS_FACTORISE_BELOW and cycle < 7
         t0 = time.perf_counter()
-        # The factorisation of the old weights goes on as a chord matrix: a relative change
-        # of the weights by ε²/(σ² + ε²) slows the contraction only by about that much (and
-        # a poor contraction makes _iterate factorise again).
-        nxt = _iterate(pb, st, max_iterations, tolerance_uas, timings, it.F)
+        F = it.F if loose else None  # a small move: factorise at the (final) weights
+        tol = tolerance_uas * (LOOSE_FACTOR if loose else 1.0)
+        nxt = _iterate(pb, st, max_iterations, tol, timings, F)
         nxt.iterations += it.iterations
         nxt.history = it.history + nxt.history
         nxt.breakdown = it.breakdown + nxt.breakdown
@@ -723,8 +750,8 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resi
         timings["excess_noise_s"] = timings.get("excess_noise_s", 0.0) + time.perf_counter() - t0
         if it.status != 0:
             break
-    # The formal errors of the final weights come from the factorisation that _solve makes at
-    # the converged state.
+    # The formal errors come from the last factorisation if it was made at the final weights
+    # near the converged state, else from one that _solve makes there.
     return eps, it
 
 
@@ -1137,6 +1164,7 @@ def _iterate(
         it.history.append(max_upd)
         it.breakdown.append(upd)
         _apply(pb, st, step)
+        it.F.moved_uas += max_upd
         bar.set_postfix(max_update_uas=f"{max_upd:.3g}", chi2=f"{lin.chi2:.4g}")
         bar.update(1)
         if max_upd < tolerance_uas:

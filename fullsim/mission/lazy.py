@@ -2,15 +2,40 @@
 
 In: a package's module name and ``{name: module}``.  Out: the package's ``__getattr__`` and
 ``__dir__`` (PEP 562), so that ``import fullsim`` stays cheap and the mission layer never pulls
-in torch until a simulator is asked for.
+in torch until a simulator is asked for; and :func:`prefetch_imports`, which imports modules a
+command needs only at its end in a background thread while it computes.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections.abc import Callable, Mapping
+import threading
+from collections.abc import Callable, Iterable, Mapping
 
-__all__ = ["lazy_exports"]
+__all__ = ["lazy_exports", "prefetch_imports"]
+
+
+def prefetch_imports(modules: Iterable[str]) -> threading.Thread:
+    """Import ``modules`` in a daemon thread and return it (started).
+
+    For a command that writes its outputs at the end with heavy libraries (matplotlib,
+    astropy: ~0.7 s each to import on the development machine): the import runs on the other
+    core while the computation sits in BLAS and numpy's loops, which release the GIL.  An
+    import that fails here is left for the real import to report; a module imported
+    concurrently by the main thread waits on Python's per-module import lock, so either
+    thread's import completes it exactly once.
+    """
+
+    def work() -> None:
+        for name in modules:
+            try:
+                importlib.import_module(name)
+            except Exception:  # noqa: BLE001 - the caller's own import raises it properly
+                pass
+
+    thread = threading.Thread(target=work, name="prefetch-imports", daemon=True)
+    thread.start()
+    return thread
 
 
 def lazy_exports(package: str, exports: Mapping[str, str]) -> tuple[Callable, Callable]:

@@ -78,3 +78,28 @@ def test_no_excess_is_found_where_the_formal_errors_are_right(small):
         eps2.append(sol.excess_noise_m**2)
     # ε² ≥ 0 is the positive part of a zero-mean estimate with SE √(2/dof) σ.
     assert np.mean(eps2) < 3 * np.sqrt(2.0 / sol.dof) * SIGMA_M**2
+
+
+def test_reused_factorisation_gives_the_formal_errors_of_the_converged_state(small, monkeypatch):
+    """The excess-noise cycles factorise at the final weights and the formal errors reuse that
+    factorisation: they must equal those of a fresh factorisation at the converged state (the
+    reference, forced by a negative reuse distance), and the solution that of a schedule that
+    factorises in every cycle, with no loose cycle, within the tolerance."""
+    import gridfit.solver as solver
+
+    delays = _delays(small, 35, EXCESS_M)
+    args = (delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori)
+    sol = solve(*args, excess_noise=True)
+    assert sol.success and sol.extra["steps"][-1] != "final"  # the cycle's factorisation served
+    monkeypatch.setattr(solver, "FORMAL_REUSE_UAS", -1.0)
+    fresh = solve(*args, excess_noise=True)
+    assert fresh.extra["steps"][-1] == "final"
+    np.testing.assert_allclose(sol.formal_errors, fresh.formal_errors, rtol=1e-9)
+    np.testing.assert_allclose(sol.tile_formal_errors, fresh.tile_formal_errors, rtol=1e-9)
+    monkeypatch.setattr(solver, "EPS_FACTORISE_BELOW", np.inf)
+    chords = solve(*args, excess_noise=True)
+    assert chords.extra["steps"] != sol.extra["steps"]  # another path to the same fixed point
+    # Both converged to 1e-3 µas; ε settled to 1e-6 relative in both.
+    assert np.abs(sol.params - chords.params).max() < 2e-3 * solver.UAS_RAD
+    assert sol.excess_noise_m == pytest.approx(chords.excess_noise_m, rel=2e-6)
+    np.testing.assert_allclose(sol.formal_errors, chords.formal_errors, rtol=1e-5)
