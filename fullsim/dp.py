@@ -175,41 +175,46 @@ def average_readouts(d_reg_m: Tensor, good: Tensor) -> tuple[Tensor, Tensor, Ten
 _SERIES_MAX_RAD = 1e-3
 
 
-def _cos_sin(x: Tensor) -> tuple[Tensor, Tensor]:
-    """cos x and sin x, by their Taylor series when every |x| < 10⁻³ rad (the attitude's
-    arcseconds; a few multiplications instead of two transcendental passes), else exactly."""
-    if float(x.abs().max()) >= _SERIES_MAX_RAD:
-        return torch.cos(x), torch.sin(x)
-    x2 = x * x
-    cos = 1.0 + x2 * (-0.5 + x2 * (1.0 / 24.0 - x2 / 720.0))
-    sin = x * (1.0 + x2 * (-1.0 / 6.0 + x2 * (1.0 / 120.0 - x2 / 5040.0)))
-    return cos, sin
+def _cos_sin(xs: tuple) -> tuple[tuple, tuple]:
+    """cos x and sin x of every tensor x of ``xs``, by their Taylor series when every |x| <
+    10⁻³ rad (the attitude's arcseconds; a few multiplications instead of two transcendental
+    passes), else exactly: one choice of method for all of them."""
+    if max(float(x.abs().max()) for x in xs) >= _SERIES_MAX_RAD:
+        return tuple(torch.cos(x) for x in xs), tuple(torch.sin(x) for x in xs)
+    cos, sin = [], []
+    for x in xs:
+        x2 = x * x
+        cos.append(1.0 + x2 * (-0.5 + x2 * (1.0 / 24.0 - x2 / 720.0)))
+        sin.append(x * (1.0 + x2 * (-1.0 / 6.0 + x2 * (1.0 / 120.0 - x2 / 5040.0))))
+    return tuple(cos), tuple(sin)
 
 
-def _bilinear(s: Tensor, angles_rad: Tensor, b: Tensor) -> Tensor:
-    """sᵀ R(a) b for every step and star, R = R_x R_y R_z of :func:`small_rotation`.
+def _bilinear(s: tuple, cos: tuple, sin: tuple, b: tuple) -> Tensor:
+    """sᵀ R(a) b for every step and star, R = R_x R_y R_z of :func:`small_rotation`, on
+    component tensors.
 
     Parameters
     ----------
-    s : Tensor[B, 1, G, 3]
-        Directions (one per star, fixed over the steps).
-    angles_rad : Tensor[B, k, 3]
-        (roll, pitch, yaw) of every step, radians.
-    b : Tensor[B, k, G, 3]
-        Baselines, metres.
+    s : tuple of three Tensor[B, G, 1]
+        x, y, z of the directions (one per star, fixed over the steps).
+    cos, sin : tuple of three Tensor[B, 1, k]
+        Cosines and sines of (roll, pitch, yaw) at every step (:func:`_cos_sin`).
+    b : tuple of three Tensor[B, G, k]
+        x, y, z of the baselines, metres.
 
     Returns
     -------
-    Tensor[B, k, G]
+    Tensor[B, G, k]
         (R_xᵀ s)ᵀ R_y (R_z b), metres: three plane rotations on components instead of the
-        3 × 3 matrix (torch's batched 3 × 3 products and reductions over a last axis of 3 cost
-        ten times their arithmetic); the same value to rounding.
+        3 × 3 matrix, with the steps last (torch's batched 3 × 3 products, its reductions over
+        a last axis of 3 and its elementwise loops over a last axis of 2 or 3 cost five to ten
+        times their arithmetic); the same value to rounding.  Any broadcastable layout gives
+        the same bits (the same operations per element).
     """
-    c, sn = _cos_sin(angles_rad)
-    ca, cb, cc = (c[..., i : i + 1] for i in range(3))  # [B, k, 1]
-    sa, sb, sc = (sn[..., i : i + 1] for i in range(3))
-    sx, sy, sz = s[..., 0], s[..., 1], s[..., 2]  # [B, 1, G]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]  # [B, k, G]
+    ca, cb, cc = cos
+    sa, sb, sc = sin
+    sx, sy, sz = s
+    bx, by, bz = b
     uy, uz = ca * sy + sa * sz, ca * sz - sa * sy  # R_xᵀ s
     vx, vy = cc * bx - sc * by, sc * bx + cc * by  # R_z b
     return sx * (cb * vx + sb * bz) + uy * vy + uz * (cb * bz - sb * vx)
@@ -411,22 +416,39 @@ class Processing:
             offset = rel[:, None] @ proj.expand(x_ref.shape[0], -1, -1)
             self._block = (offset, baselines(x_ref, self.setup.geometry)[:, None])
         offset, base_ref = self._block
-        n_iter, k = self._map[0], gauge_mapped_m.shape[1]
+        n_iter = self._map[0]
         out = gauge_mapped_m - offset  # [B, k, 18]: residuals about x_ref, mapped
         n_resid = proj.shape[-1] - 10
         post = out[..., :n_resid]
         closure = torch.sqrt(torch.sum(post * post, dim=-1) / proj.shape[0])
-        base = base_ref + out[..., n_resid : n_resid + 9].unflatten(-1, (3, 3))  # [B, k, 3, 3]
-        # Attitude: n_iter iterations of the frozen gain on the exact rotation.
-        s_cat = self.setup.s_cat_body[:, None]  # [B, 1, 3, 3]
-        a = self.angles[:, None].expand(-1, k, -1)
-        k_guide, k_roll = self.gain.guide[:, None], self.gain.roll[:, None]  # [B,1,3,G], [B,1,3]
+        # Component by component with the steps last (torch vectorises its loops along the
+        # last axis; a last axis of 2 or 3 runs them 5-8x slower): baselines [B, xyz, i, k],
+        # directions [B, i, 1], angles [B, 1, k]; every element by the operations of the
+        # [B, k, ...] form, so the same bits.
+        moves = out[..., n_resid : n_resid + 9].transpose(1, 2).unflatten(1, (3, 3))
+        base = base_ref[:, 0].transpose(1, 2)[..., None] + moves.transpose(1, 2)
+        s_cat = self.setup.s_cat_body[..., None]  # [B, 3, 3, 1]
+        s_c = tuple(s_cat[:, :, c] for c in range(3))
+        guide = guide_meas_m.transpose(1, 2)  # [B, G, k]
+        roll = roll_meas_rad[:, None]  # [B, 1, k]
+        a = tuple(self.angles[:, c, None, None] for c in range(3))  # [B, 1, 1] at the start
+        k_guide, k_roll = self.gain.guide[..., None, None], self.gain.roll[..., None, None]
         for _ in range(n_iter):
-            res = guide_meas_m - _bilinear(s_cat[:, :, 1:], a, base[:, :, 1:])
-            step = k_roll * (roll_meas_rad - a[..., 0])[..., None]
-            for g in range(res.shape[-1]):
-                step = step + k_guide[..., g] * res[..., g : g + 1]
-            a = a + step
-        self.angles = a[:, -1]
-        d_exp = _bilinear(s_cat[:, :, :1], a, base[:, :, :1])[..., 0]
+            cos, sin = _cos_sin(a)
+            pred = _bilinear(
+                tuple(v[:, 1:] for v in s_c), cos, sin, tuple(base[:, c, 1:] for c in range(3))
+            )  # [B, G, k]
+            res = guide - pred
+            nxt = []
+            for c in range(3):
+                step = k_roll[:, c] * (roll - a[0])
+                for g in range(res.shape[1]):
+                    step = step + k_guide[:, c, g] * res[:, g : g + 1]
+                nxt.append(a[c] + step)
+            a = tuple(nxt)
+        self.angles = torch.stack([v[:, 0, -1] for v in a], dim=-1)
+        cos, sin = _cos_sin(a)
+        d_exp = _bilinear(
+            tuple(v[:, :1] for v in s_c), cos, sin, tuple(base[:, c, :1] for c in range(3))
+        )[:, 0]
         return d_exp, closure

@@ -25,6 +25,7 @@ from fullsim.mission.spacecraft import (
     gauge_lengths,
     incidence_matrix,
     rocking_angles,
+    rocking_components,
 )
 
 __all__ = [
@@ -36,6 +37,7 @@ __all__ = [
     "vibration_mean_factor",
     "vibration_interval_factor",
     "rotate_rows_small",
+    "dots_by_components",
     "gauge_linearisation",
 ]
 
@@ -309,10 +311,13 @@ class BlockGen:
         self.gauge_s, self.gauge_c = ph.gauge_s, ph.gauge_c  # [B, 3N]
         self.psi = torch.cat([self.cos_psi, self.sin_psi], dim=-1)  # [n, 2·3N]
         self._mapped = None
-        # Sub-step vibration of the baseline end points only: [start, end] per interferometer.
-        self.end_s, self.end_c = ph.end_s, ph.end_c  # [B, 6, 3]
-        self.end_cos_psi = torch.cos(psi[:, ph.ends]).contiguous()  # [n, 6, 3]
-        self.end_sin_psi = torch.sin(psi[:, ph.ends]).contiguous()
+        # Sub-step vibration of the baseline end points only: [start, end] per interferometer,
+        # with the steps last ([6, 3, n]): the truth is evaluated component by component on
+        # [B, ..., k] tensors, whose elementwise products torch vectorises along the steps
+        # (a last axis of 3 or 4 runs its loops 5-8x slower).
+        self.end_s, self.end_c = ph.end_s[..., None], ph.end_c[..., None]  # [B, 6, 3, 1]
+        self.end_cos_psi = torch.cos(psi[:, ph.ends]).permute(1, 2, 0).contiguous()  # [6, 3, n]
+        self.end_sin_psi = torch.sin(psi[:, ph.ends]).permute(1, 2, 0).contiguous()
 
     def _mapped_table(self, gauge_map: Tensor) -> Tensor:
         """``[B, 2·3N, P]``: the mapped vibration of the lengths, (ℓ − ℓ_still) @ gauge_map, is
@@ -352,24 +357,32 @@ class BlockGen:
         dev = st.t0_tile_s.device
         steps = torch.arange(j0, j0 + k, dtype=torch.float64, device=dev)
         t = st.t0_tile_s[:, None] + (steps + 0.5) * st.step_s  # [B, k]
-        ang = rocking_angles(t, st.rock_amplitude_rad, st.rock_slot_s)  # [B, k, 3]
+        # Component by component with the steps last (the same numbers as rotated_dots of
+        # rocking_angles on [B, k, ...] tensors, faster): angles [B, 1, k], baselines [B, 4, k].
+        ang = rocking_components(t, st.rock_amplitude_rad, st.rock_slot_s)  # 3 × [B, k]
         B = t.shape[0]
         if not self.vibrating:
-            base = self.base0.expand(B, k, -1, -1)
+            base = self.base0[..., None].expand(B, -1, -1, k)
             if gauge_map is None:
                 gauges = st.gauge0_m.expand(B, k, -1)
             else:
                 gauges = st.gauge0_m.new_zeros(B, k, gauge_map.shape[-1])
         else:
             vib = (
-                self.end_s[:, None] * self.end_cos_psi[j0 : j0 + k]
-                + self.end_c[:, None] * self.end_sin_psi[j0 : j0 + k]
-            )  # [B, k, 6, 3]
-            base = self.base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])
+                self.end_s * self.end_cos_psi[..., j0 : j0 + k]
+                + self.end_c * self.end_sin_psi[..., j0 : j0 + k]
+            )  # [B, 6, 3, k]
+            base = self.base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, k]
             gauges = self._gauges(j0, k, gauge_map)
         # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
-        base4 = base.index_select(2, self.star_baseline)
-        return GenOut(rotated_dots(st.s_body, ang, base4), gauges, ang[..., 0])
+        base4 = base.index_select(1, self.star_baseline)  # [B, 4, 3, k]
+        v = st.s_body[..., None]  # [B, 4, 3, 1]
+        dots = dots_by_components(
+            (v[:, :, 0], v[:, :, 1], v[:, :, 2]),
+            tuple(a[:, None] for a in ang),
+            (base4[:, :, 0], base4[:, :, 1], base4[:, :, 2]),
+        )  # [B, 4, k]
+        return GenOut(dots.transpose(1, 2).contiguous(), gauges, ang[0])
 
 
 def rotated_dots(v: Tensor, theta: Tensor, b: Tensor) -> Tensor:
@@ -392,9 +405,33 @@ def rotated_dots(v: Tensor, theta: Tensor, b: Tensor) -> Tensor:
         component tensors instead of ``[..., 3]`` vectors (torch's reductions over a last axis
         of 3 cost ten times their arithmetic); the same value to rounding.
     """
-    vx, vy, vz = (v[:, None, :, i] for i in range(3))  # [B, 1, G]
-    tx, ty, tz = (theta[..., i : i + 1] for i in range(3))  # [B, k, 1]
-    bx, by, bz = b[..., 0], b[..., 1], b[..., 2]  # [B, k, G]
+    return dots_by_components(
+        tuple(v[:, None, :, i] for i in range(3)),  # [B, 1, G]
+        tuple(theta[..., i : i + 1] for i in range(3)),  # [B, k, 1]
+        (b[..., 0], b[..., 1], b[..., 2]),  # [B, k, G]
+    )
+
+
+def dots_by_components(v: tuple, theta: tuple, b: tuple) -> Tensor:
+    """The series of :func:`rotated_dots` on component tensors of any broadcastable layout.
+
+    Parameters
+    ----------
+    v, theta, b : tuple of three Tensors
+        The x, y, z components of the directions, of the rotation vectors (radians) and of the
+        baselines (metres), each broadcastable to the output's shape: ``[B, 1, G]``,
+        ``[B, k, 1]``, ``[B, k, G]`` for :func:`rotated_dots`; ``[B, G, 1]``, ``[B, 1, k]``,
+        ``[B, G, k]`` (steps last, which torch's loops vectorise) for :class:`BlockGen`.
+
+    Returns
+    -------
+    Tensor
+        v·b (1 − θ²/2) − θ·(v × b) (1 − θ²/6) + (θ·b)(θ·v)(1/2 − θ²/24), metres; every element
+        by the same operations in the same order whatever the layout, so the same bits.
+    """
+    vx, vy, vz = v
+    tx, ty, tz = theta
+    bx, by, bz = b
     t2 = tx * tx + ty * ty + tz * tz
     vb = vx * bx + vy * by + vz * bz
     triple = tx * (vy * bz - vz * by) + ty * (vz * bx - vx * bz) + tz * (vx * by - vy * bx)

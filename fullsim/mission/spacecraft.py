@@ -62,6 +62,7 @@ __all__ = [
     "small_rotation",
     "angles_from_rotation",
     "rocking_angles",
+    "rocking_components",
     "rocking_rotation",
     "true_attitude",
     "roll_angle",
@@ -335,14 +336,27 @@ def rocking_angles(
     θ(s) = A / (3√3/8) · sin(2πs/T) sin²(πs/T), s the time since the start of slot
     k = floor(t/T), axis k mod 3.
     """
-    t = t_since_tile_start_s
+    theta, axis = _rocking_angle(t_since_tile_start_s, amplitude_rad, slot_s)
+    axes = torch.arange(3, dtype=theta.dtype, device=theta.device)
+    return torch.where(axis[..., None] == axes, theta[..., None], 0.0)
+
+
+def rocking_components(
+    t_since_tile_start_s: Tensor, amplitude_rad: float, slot_s: float = 20.0
+) -> tuple[Tensor, Tensor, Tensor]:
+    """:func:`rocking_angles` as its three components, each shaped like the times (the same
+    numbers, without a last axis of 3)."""
+    theta, axis = _rocking_angle(t_since_tile_start_s, amplitude_rad, slot_s)
+    return tuple(torch.where(axis == float(c), theta, 0.0) for c in range(3))
+
+
+def _rocking_angle(t: Tensor, amplitude_rad: float, slot_s: float) -> tuple[Tensor, Tensor]:
+    """The rocking angle θ(s) of the current slot and its axis index (0, 1, 2 as floats)."""
     k = torch.floor(t / slot_s)
     x = (t - k * slot_s) * (math.pi / slot_s)
     sx = torch.sin(x)
     theta = torch.sin(2.0 * x) * sx * sx * (amplitude_rad / ROCK_SHAPE_PEAK)
-    axis = torch.remainder(k, 3.0)
-    axes = torch.arange(3, dtype=t.dtype, device=t.device)
-    return torch.where(axis[..., None] == axes, theta[..., None], 0.0)
+    return theta, torch.remainder(k, 3.0)
 
 
 def rocking_rotation(

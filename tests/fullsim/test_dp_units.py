@@ -228,3 +228,26 @@ def test_average_readouts_no_readout_in_the_batch():
                                        torch.zeros(3, 0, dtype=torch.bool))  # fmt: skip
     assert n.tolist() == [0, 0, 0]
     assert torch.isnan(delay).all() and torch.isnan(sigma).all()
+
+
+@pytest.mark.parametrize("scale_rad", [5e-6, 0.2])  # the series branch and the exact one
+def test_bilinear_by_components_matches_the_rotation_matrix(scale_rad):
+    """DP's component form of sᵀ R(a) b (steps last) against spacecraft.small_rotation's
+    3 × 3 matrix, for several stars and steps."""
+    from fullsim.dp import _bilinear, _cos_sin
+    from fullsim.mission.spacecraft import small_rotation
+
+    g = torch.Generator().manual_seed(3)
+    B, G, k = 5, 3, 7
+    s = torch.nn.functional.normalize(
+        torch.randn(B, G, 3, generator=g, dtype=torch.float64), dim=-1
+    )
+    b = 10.0 * torch.randn(B, k, G, 3, generator=g, dtype=torch.float64)
+    ang = scale_rad * torch.randn(B, k, 3, generator=g, dtype=torch.float64)
+    ref = torch.einsum("bgi,bkij,bkgj->bkg", s, small_rotation(ang), b)  # [B, k, G]
+    cos, sin = _cos_sin(tuple(ang[:, None, :, c] for c in range(3)))
+    out = _bilinear(
+        tuple(s[:, :, c, None] for c in range(3)), cos, sin,
+        tuple(b[..., c].transpose(1, 2) for c in range(3)),
+    )  # fmt: skip
+    torch.testing.assert_close(out.transpose(1, 2), ref, rtol=0.0, atol=1e-13)
