@@ -24,7 +24,6 @@ from fullsim.mission.spacecraft import (
     Geometry,
     gauge_lengths,
     incidence_matrix,
-    rocking_angles,
     rocking_components,
 )
 
@@ -246,27 +245,35 @@ class StepGen:
             torch.arange(static.n_sub, dtype=torch.float64, device=dev) + 0.5
         ) / static.n_sub
         self.w_ends, self.w_flat = self.ph.w[self.ph.ends], self.ph.w.flatten()
+        # Component by component with the sub-steps last, as in BlockGen (torch vectorises its
+        # loops along the last axis): end-point amplitudes [B, 6, 3, 1], directions [B, 4, 1].
+        self.end_s, self.end_c = self.ph.end_s[..., None], self.ph.end_c[..., None]
+        v = static.s_body[..., None]
+        self.v = (v[:, :, 0], v[:, :, 1], v[:, :, 2])
 
     def __call__(self, step: int) -> GenOut:
         """Truth at the sub-step midpoints of step ``step`` (as :func:`gen_step`)."""
         st, ph = self.static, self.ph
         offs = (step + self.frac) * st.step_s  # [S], s from the span start
         t = st.t0_tile_s[:, None] + offs  # [B, S]
-        ang = rocking_angles(t, st.rock_amplitude_rad, st.rock_slot_s)  # [B, S, 3]
+        ang = rocking_components(t, st.rock_amplitude_rad, st.rock_slot_s)  # 3 × [B, S]
         B = t.shape[0]
         if self.vibrating:
-            psi = offs[:, None, None] * self.w_ends  # [S, 6, 3]
-            vib = ph.end_s[:, None] * torch.cos(psi) + ph.end_c[:, None] * torch.sin(psi)
-            base = ph.base0 + (vib[:, :, 1::2] - vib[:, :, 0::2])  # [B, S, 3, 3]
+            psi = (offs[:, None, None] * self.w_ends).permute(1, 2, 0)  # [6, 3, S]
+            vib = self.end_s * torch.cos(psi) + self.end_c * torch.sin(psi)  # [B, 6, 3, S]
+            base = ph.base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, S]
             psi_c = ((step + 0.5) * st.step_s) * self.w_flat  # [3N], at the step centre
             disp = ph.gauge_s * torch.cos(psi_c) + ph.gauge_c * torch.sin(psi_c)  # [B, 3N]
             gauges = torch.addmm(st.gauge0_m, disp, st.gauge_jac_t)
         else:
-            base = ph.base0.expand(B, st.n_sub, -1, -1)
+            base = ph.base0[..., None].expand(B, -1, -1, st.n_sub)
             gauges = st.gauge0_m.expand(B, -1)
         # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
-        base4 = base.index_select(2, self.star_baseline)
-        return GenOut(rotated_dots(st.s_body, ang, base4), gauges, ang[..., 0].mean(dim=1))
+        base4 = base.index_select(1, self.star_baseline)  # [B, 4, 3, S]
+        dots = dots_by_components(
+            self.v, tuple(a[:, None] for a in ang), (base4[:, :, 0], base4[:, :, 1], base4[:, :, 2])
+        )  # [B, 4, S]
+        return GenOut(dots.transpose(1, 2).contiguous(), gauges, ang[0].mean(dim=1))
 
 
 class BlockGen:
