@@ -729,9 +729,10 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resi
         if cycle > 0:  # the first estimate is that of the residuals given
             new = excess_noise_m(_residuals(pb, st), sigma, dof)
         move = abs(new - eps) / max(new, 1e-300)
-        if (move <= EPS_SETTLED and not loose) or new == 0.0:
+        if move <= EPS_SETTLED and not loose:
             # The weights, the solution and the factorisation stay those of ε (within
-            # EPS_SETTLED of the new estimate).
+            # EPS_SETTLED of the new estimate).  An estimate that falls to 0 moves ε by
+            # 1/1e-300: the weights go back to the file's and the solution follows them.
             break
         if move > EPS_SETTLED:
             eps = new
