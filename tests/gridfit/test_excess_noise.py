@@ -103,3 +103,28 @@ def test_reused_factorisation_gives_the_formal_errors_of_the_converged_state(sma
     assert np.abs(sol.params - chords.params).max() < 2e-3 * solver.UAS_RAD
     assert sol.excess_noise_m == pytest.approx(chords.excess_noise_m, rel=2e-6)
     np.testing.assert_allclose(sol.formal_errors, chords.formal_errors, rtol=1e-5)
+
+
+def test_an_excess_that_falls_to_zero_restores_the_file_weights(small, monkeypatch):
+    """If a later cycle's estimate is 0 (χ² ≤ dof at the file's errors), the fit goes back to
+    the file's weights and converges there: the solution and formal errors of the fit without
+    excess noise, and an excess of 0.  (The estimator is replaced by one that returns a value
+    once and 0 afterwards: a planted sequence for the cycle logic.)"""
+    import gridfit.solver as solver
+
+    delays = _delays(small, 36, 0.0)
+    args = (delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori)
+    plain = solve(*args, excess_noise=False)
+    calls = []
+
+    def planted(resid_m, sigma_m, dof):
+        calls.append(dof)
+        return 0.2e-9 if len(calls) == 1 else 0.0
+
+    monkeypatch.setattr(solver, "excess_noise_m", planted)
+    sol = solve(*args, excess_noise=True)
+    assert sol.success and sol.excess_noise_m == 0.0 and len(calls) >= 3
+    assert np.abs(sol.params - plain.params).max() < 2e-3 * solver.UAS_RAD
+    np.testing.assert_allclose(sol.formal_errors, plain.formal_errors, rtol=1e-9)
+    # Both converged to 1e-3 µas: χ² agrees to second order in that (~1e-7 relative here).
+    assert sol.chi2_reduced == pytest.approx(plain.chi2_reduced, rel=1e-6)
