@@ -179,7 +179,8 @@ def _cos_sin(xs: tuple) -> tuple[tuple, tuple]:
     """cos x and sin x of every tensor x of ``xs``, by their Taylor series when every |x| <
     10⁻³ rad (the attitude's arcseconds; a few multiplications instead of two transcendental
     passes), else exactly: one choice of method for all of them."""
-    if max(float(x.abs().max()) for x in xs) >= _SERIES_MAX_RAD:
+    # One host synchronisation for all of them (a device tensor's float() waits for it).
+    if float(torch.stack([x.abs().max() for x in xs]).max()) >= _SERIES_MAX_RAD:
         return tuple(torch.cos(x) for x in xs), tuple(torch.sin(x) for x in xs)
     cos, sin = [], []
     for x in xs:
