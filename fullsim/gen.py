@@ -273,7 +273,10 @@ class StepGen:
         dots = dots_by_components(
             self.v, tuple(a[:, None] for a in ang), (base4[:, :, 0], base4[:, :, 1], base4[:, :, 2])
         )  # [B, 4, S]
-        return GenOut(dots.transpose(1, 2).contiguous(), gauges, ang[0].mean(dim=1))
+        # The roll's mean over the sub-steps from the [B, S, 3] layout it always had: torch's
+        # mean sums a strided and a contiguous row in different orders for some S (1 ulp).
+        roll = torch.stack(ang, dim=-1)[..., 0].mean(dim=1)
+        return GenOut(dots.transpose(1, 2).contiguous(), gauges, roll)
 
 
 class BlockGen:

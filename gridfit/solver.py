@@ -84,14 +84,18 @@ STAR_COLUMNS = ("lon", "lat", "pm_lon", "pm_lat", "plx")
 #: else the next step factorises again.
 CHORD_CONTRACTION = 0.1
 #: The formal errors reuse the last factorisation (at the final weights) when the solution has
-#: moved less than this since its linearisation point: the partials then differ by < 5e-10
-#: relative (100 µas = 4.8e-10 rad), far below any digit the formal errors are quoted to; else
-#: the converged state is factorised once more.
+#: moved less than this since its linearisation point (the sum of the steps' largest updates as
+#: the convergence test measures them: star parameters and tile delays over the baseline): the
+#: partials then differ by < 5e-10 relative (100 µas = 4.8e-10 rad), far below any digit the
+#: formal errors are quoted to; else the converged state is factorised once more.
 FORMAL_REUSE_UAS = 100.0
-#: The excess-noise cycles stop when a new estimate of ε moves by less than this, relative:
-#: the weights, the solution and its factorisation are then those of an ε within this of the
-#: one the final residuals give (χ²/dof = 1 to ~1e-7).
-EPS_SETTLED = 1e-6
+#: The excess-noise cycles stop when the converged solution's χ²/dof, with the weights it was
+#: made with, is within this of 1 (the condition that defines ε): the weights, the solution
+#: and its factorisation then agree.  On χ², not on ε: where ε ≪ σ, ε moves by 1e-6 to 4e-5
+#: from one cycle to the next from the solution's tolerance alone while χ² does not (a bound
+#: on ε there never settled), and χ² is what the weights must honour.  The solution's own
+#: tolerance leaves χ²/dof ~1e-7 of noise.
+CHI2_SETTLED = 5e-7
 #: A cycle whose ε moved by more than this (relative) is iterated with the old factorisation
 #: (chord steps) to LOOSE_FACTOR × the tolerance only: the next ε depends on the solution to
 #: second order, and the weights will move again.  A smaller move factorises at the new
@@ -635,9 +639,11 @@ def _solve(
     it = _iterate(pb, st, max_iterations, tolerance_uas, timings)
     resid = _residuals(pb, st)  # of the converged state, read by both below
     chi2_formal = _chi2_reduced(pb, resid)
-    eps_m = 0.0
+    eps_m, eps_settled = 0.0, True
     if excess_noise and it.status == 0:
-        eps_m, it = _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid)
+        eps_m, it, eps_settled = _excess_noise_refit(
+            pb, st, it, max_iterations, tolerance_uas, timings, resid
+        )
     F = it.F
     stale = F is None or F.w_obs is not pb.w_obs  # no factorisation, or weights changed since
     far = F is not None and F.moved_uas > FORMAL_REUSE_UAS
@@ -650,6 +656,9 @@ def _solve(
         it.kinds.append("final")
     sol = _finish(pb, st, it, baseline_length, formal_errors, diagnostics, timings, t_start)
     sol.excess_noise_m = eps_m
+    sol.extra["excess_noise_settled"] = eps_settled
+    if not eps_settled:
+        sol.message += "; the excess noise did not settle in 8 cycles (χ²/dof ≠ 1 with it)"
     sol.chi2_reduced_formal = chi2_formal
     return sol
 
@@ -707,39 +716,50 @@ def excess_noise_m(resid_m: np.ndarray, sigma_m: np.ndarray, dof: int) -> float:
 
 
 def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resid):
-    """Alternate the excess-noise estimate and the weighted solution until ε settles.
+    """Alternate the excess-noise estimate and the weighted solution until they agree.
 
     The residuals of a converged solution give ε; the solution is iterated again with weights
-    1/(σ² + ε²) from where it stands, and the cycle repeats until a new estimate moves ε by
-    less than :data:`EPS_SETTLED` (relative).  ε is a fixed point that the cycles approach
-    fast (each moves it ~10⁻⁴ of the move before, on the nominal grid), and it depends on the
-    solution only to second order (χ² is stationary there), so a cycle whose ε moved by more
-    than :data:`EPS_FACTORISE_BELOW` is iterated with the old factorisation (chord steps) to a
-    loose tolerance only, and the first cycle with a smaller move factorises at its weights:
-    those are then final, and the formal errors read that factorisation (no other one at the
-    converged state).  ``resid`` are the residuals of the converged state ``st`` (m).
+    1/(σ² + ε²) from where it stands, and the cycle repeats until the converged solution's
+    χ²/dof with its own weights is within :data:`CHI2_SETTLED` of 1 (or ε = 0 and χ² ≤ dof).
+    ε is a fixed point that the cycles approach fast (each moves it ~10⁻⁴ of the move before, on
+    the nominal grid), and it depends on the solution only to second order (χ² is stationary
+    there), so a cycle whose ε moved by more than :data:`EPS_FACTORISE_BELOW` (relative) is
+    iterated with the old factorisation (chord steps) to :data:`LOOSE_FACTOR` × the tolerance
+    only, and a cycle with a smaller move factorises at its weights.  Those are final unless a
+    later cycle moves ε again (then it factorises again); the formal errors read the last
+    factorisation if it was made at the final weights near the converged state
+    (:data:`FORMAL_REUSE_UAS`), else :func:`_solve` makes one there.
+
+    Returns
+    -------
+    eps_m : float
+        ε, m.
+    it : _Iterations
+    settled : bool
+        False if eight cycles did not bring χ²/dof within :data:`CHI2_SETTLED` of 1.
     """
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)
     new = excess_noise_m(resid, sigma, dof)
     if new == 0.0:
-        return 0.0, it  # χ² ≤ dof already: the weights and the factorisation stand
-    eps, loose = 0.0, False
+        return 0.0, it, True  # χ² ≤ dof already: the weights and the factorisation stand
+    eps, loose, settled, r = 0.0, False, False, resid
     for cycle in range(8):
         if cycle > 0:  # the first estimate is that of the residuals given
-            new = excess_noise_m(_residuals(pb, st), sigma, dof)
-        move = abs(new - eps) / max(new, 1e-300)
-        if move <= EPS_SETTLED and not loose:
-            # The weights, the solution and the factorisation stay those of ε (within
-            # EPS_SETTLED of the new estimate).  An estimate that falls to 0 moves ε by
-            # 1/1e-300: the weights go back to the file's and the solution follows them.
-            break
-        if move > EPS_SETTLED:
+            r = _residuals(pb, st)
+            new = excess_noise_m(r, sigma, dof)
+        chi = float(np.sum((r * pb.w_obs) ** 2)) / dof  # with the weights of this solution
+        settled = abs(chi - 1.0) <= CHI2_SETTLED or (new == 0.0 and eps == 0.0)
+        if settled and not loose:
+            break  # the weights, the solution and (if made here) the factorisation agree
+        move = abs(new - eps) / max(new, eps, 1e-300)
+        if not settled:
+            # An estimate that falls to 0 sets the file's weights back (1/√σ² = 1/σ exactly).
             eps = new
             pb.w_obs = 1.0 / np.sqrt(sigma**2 + eps**2)
         loose = move > EPS_FACTORISE_BELOW and cycle < 7
         t0 = time.perf_counter()
-        F = it.F if loose else None  # a small move: factorise at the (final) weights
+        F = it.F if loose else None  # a small move: factorise at these weights
         tol = tolerance_uas * (LOOSE_FACTOR if loose else 1.0)
         nxt = _iterate(pb, st, max_iterations, tol, timings, F)
         nxt.iterations += it.iterations
@@ -749,11 +769,10 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resi
         nxt.kinds = it.kinds + nxt.kinds
         it = nxt
         timings["excess_noise_s"] = timings.get("excess_noise_s", 0.0) + time.perf_counter() - t0
+        settled = False  # the solution moved: only the next estimate can say
         if it.status != 0:
             break
-    # The formal errors come from the last factorisation if it was made at the final weights
-    # near the converged state, else from one that _solve makes there.
-    return eps, it
+    return eps, it, settled
 
 
 def _prepare(
@@ -1203,7 +1222,8 @@ def _finish(
         "n_blocks": len(net.blocks),
         "max_block_params": int(max(5 * (s1 - s0) for s0, s1 in net.blocks)),
     }
-    fac, border = it.F.fac, it.F.border
+    # No factorisation is kept when neither is asked for and the last step was a poor chord.
+    fac, border = (it.F.fac, it.F.border) if it.F is not None else (None, None)
     if formal_errors:
         t0 = time.perf_counter()
         sig_x, sig_t_est, sig_g = _formal_errors(fac, border, it.F.lin, net, n_tp, has_global)

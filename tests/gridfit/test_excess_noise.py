@@ -38,6 +38,20 @@ def _delays(small, seed, extra_m):
     return delays
 
 
+def _varied_delays(small, seed, extra_m):
+    """Exact synthetic delays plus noise of a formal error σᵢ drawn per observation
+    (0.1–1 nm), plus ``extra_m`` the file does not carry: with σ varied, the weights
+    1/(σᵢ² + ε²) are not a rescaling of 1/σᵢ², so the solution depends on ε."""
+    delays, _ = synthetic_delays(
+        small.obs_true, small.catalog_true, small.t_ref_s, SIGMA_M, seed, add_noise=False
+    )
+    rng = np.random.default_rng(2000 + seed)
+    sigma = rng.uniform(0.1e-9, 1e-9, len(delays))
+    delays["sigma_m"] = sigma
+    delays["delay_m"] = delays["delay_m"] + rng.normal(0.0, np.hypot(sigma, extra_m))
+    return delays
+
+
 def test_planted_excess_noise_is_recovered_and_makes_the_formal_errors_honest(small):
     seeds = [31, 32, 33, 34]
     z2_on, z2_off, eps = [], [], []
@@ -87,10 +101,18 @@ def test_reused_factorisation_gives_the_formal_errors_of_the_converged_state(sma
     factorises in every cycle, with no loose cycle, within the tolerance."""
     import gridfit.solver as solver
 
-    delays = _delays(small, 35, EXCESS_M)
+    delays = _varied_delays(small, 35, EXCESS_M)
     args = (delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori)
     sol = solve(*args, excess_noise=True)
-    assert sol.success and sol.extra["steps"][-1] != "final"  # the cycle's factorisation served
+    assert sol.success and sol.extra["excess_noise_settled"]
+    assert sol.extra["steps"][-1] != "final"  # the cycle's factorisation served
+    # Converged to the tolerance asked for (1e-3 µas), not to the cycles' loose one.
+    assert sol.max_last_update_uas < 1e-3 and "tolerance 0.001 µas" in sol.message
+    assert sol.chi2_reduced == pytest.approx(1.0, abs=solver.CHI2_SETTLED)
+    # ε moves the solution here (σ varied): far more than the tolerance, so a schedule that
+    # stopped early or at other weights would show below.
+    plain = solve(*args, excess_noise=False)
+    assert np.abs(sol.params - plain.params).max() > 0.05 * solver.UAS_RAD
     monkeypatch.setattr(solver, "FORMAL_REUSE_UAS", -1.0)
     fresh = solve(*args, excess_noise=True)
     assert fresh.extra["steps"][-1] == "final"
@@ -112,7 +134,7 @@ def test_an_excess_that_falls_to_zero_restores_the_file_weights(small, monkeypat
     once and 0 afterwards: a planted sequence for the cycle logic.)"""
     import gridfit.solver as solver
 
-    delays = _delays(small, 36, 0.0)
+    delays = _varied_delays(small, 36, 0.0)
     args = (delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori)
     plain = solve(*args, excess_noise=False)
     calls = []
