@@ -36,7 +36,7 @@ __all__ = [
     "vibration_mean_factor",
     "vibration_interval_factor",
     "rotate_rows_small",
-    "dots_by_components",
+    "rotated_dots",
     "gauge_linearisation",
 ]
 
@@ -248,8 +248,7 @@ class StepGen:
         # Component by component with the sub-steps last, as in BlockGen (torch vectorises its
         # loops along the last axis): end-point amplitudes [B, 6, 3, 1], directions [B, 4, 1].
         self.end_s, self.end_c = self.ph.end_s[..., None], self.ph.end_c[..., None]
-        v = static.s_body[..., None]
-        self.v = (v[:, :, 0], v[:, :, 1], v[:, :, 2])
+        self.v = _direction_components(static)
 
     def __call__(self, step: int) -> GenOut:
         """Truth at the sub-step midpoints of step ``step`` (as :func:`gen_step`)."""
@@ -268,15 +267,11 @@ class StepGen:
         else:
             base = ph.base0[..., None].expand(B, -1, -1, st.n_sub)
             gauges = st.gauge0_m.expand(B, -1)
-        # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
-        base4 = base.index_select(1, self.star_baseline)  # [B, 4, 3, S]
-        dots = dots_by_components(
-            self.v, tuple(a[:, None] for a in ang), (base4[:, :, 0], base4[:, :, 1], base4[:, :, 2])
-        )  # [B, 4, S]
+        delay = _truth_delays(self.v, ang, base, self.star_baseline)
         # The roll's mean over the sub-steps from the [B, S, 3] layout it always had: torch's
         # mean sums a strided and a contiguous row in different orders for some S (1 ulp).
         roll = torch.stack(ang, dim=-1)[..., 0].mean(dim=1)
-        return GenOut(dots.transpose(1, 2).contiguous(), gauges, roll)
+        return GenOut(delay, gauges, roll)
 
 
 class BlockGen:
@@ -328,6 +323,7 @@ class BlockGen:
         self.end_s, self.end_c = ph.end_s[..., None], ph.end_c[..., None]  # [B, 6, 3, 1]
         self.end_cos_psi = torch.cos(psi[:, ph.ends]).permute(1, 2, 0).contiguous()  # [6, 3, n]
         self.end_sin_psi = torch.sin(psi[:, ph.ends]).permute(1, 2, 0).contiguous()
+        self.v = _direction_components(static)
 
     def _mapped_table(self, gauge_map: Tensor) -> Tensor:
         """``[B, 2·3N, P]``: the mapped vibration of the lengths, (ℓ − ℓ_still) @ gauge_map, is
@@ -367,8 +363,7 @@ class BlockGen:
         dev = st.t0_tile_s.device
         steps = torch.arange(j0, j0 + k, dtype=torch.float64, device=dev)
         t = st.t0_tile_s[:, None] + (steps + 0.5) * st.step_s  # [B, k]
-        # Component by component with the steps last (the same numbers as rotated_dots of
-        # rocking_angles on [B, k, ...] tensors, faster): angles [B, 1, k], baselines [B, 4, k].
+        # Component by component with the steps last: angles 3 × [B, k], baselines [B, 3, 3, k].
         ang = rocking_components(t, st.rock_amplitude_rad, st.rock_slot_s)  # 3 × [B, k]
         B = t.shape[0]
         if not self.vibrating:
@@ -384,60 +379,45 @@ class BlockGen:
             )  # [B, 6, 3, k]
             base = self.base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, k]
             gauges = self._gauges(j0, k, gauge_map)
-        # Science baseline for the catalog direction: the 4th "star" uses baseline 0.
-        base4 = base.index_select(1, self.star_baseline)  # [B, 4, 3, k]
-        v = st.s_body[..., None]  # [B, 4, 3, 1]
-        dots = dots_by_components(
-            (v[:, :, 0], v[:, :, 1], v[:, :, 2]),
-            tuple(a[:, None] for a in ang),
-            (base4[:, :, 0], base4[:, :, 1], base4[:, :, 2]),
-        )  # [B, 4, k]
-        return GenOut(dots.transpose(1, 2).contiguous(), gauges, ang[0])
+        return GenOut(_truth_delays(self.v, ang, base, self.star_baseline), gauges, ang[0])
 
 
-def rotated_dots(v: Tensor, theta: Tensor, b: Tensor) -> Tensor:
+def _direction_components(static: GenStatic) -> tuple[Tensor, Tensor, Tensor]:
+    """x, y, z of the four directions ``s_body``, each ``[B, 4, 1]`` (for the steps last)."""
+    v = static.s_body[..., None]
+    return v[:, :, 0], v[:, :, 1], v[:, :, 2]
+
+
+def _truth_delays(v: tuple, ang: tuple, base: Tensor, star_baseline: Tensor) -> Tensor:
+    """True delays ``[B, k, 4]`` from the directions' components ``v`` (3 × ``[B, 4, 1]``), the
+    rocking angles ``ang`` (3 × ``[B, k]``) and the baselines ``base [B, 3, 3, k]`` (baseline,
+    component, step); the 4th "star" (the catalog direction) uses the science baseline 0."""
+    base4 = base.index_select(1, star_baseline)  # [B, 4, 3, k]
+    theta = tuple(a[:, None] for a in ang)  # 3 × [B, 1, k]
+    dots = rotated_dots(v, theta, (base4[:, :, 0], base4[:, :, 1], base4[:, :, 2]))  # [B, 4, k]
+    return dots.transpose(1, 2).contiguous()
+
+
+def rotated_dots(v: tuple, theta: tuple, b: tuple) -> Tensor:
     """(Rᵀ v)·b of :func:`rotate_rows_small` for every step, written out by components.
 
     Parameters
     ----------
-    v : Tensor[B, G, 3]
-        Directions, fixed over the steps.
-    theta : Tensor[B, k, 3]
-        Rotation vectors of every step, radians (|θ| ≲ 10⁻⁴).
-    b : Tensor[B, k, G, 3]
-        Baselines, metres.
-
-    Returns
-    -------
-    Tensor[B, k, G]
-        v·b (1 − θ²/2) − θ·(v × b) (1 − θ²/6) + (θ·b)(θ·v)(1/2 − θ²/24), metres: the series of
-        :func:`rotate_rows_small` dotted with b ((θ × v)·b = θ·(v × b)), on ``[B, k, G]``
-        component tensors instead of ``[..., 3]`` vectors (torch's reductions over a last axis
-        of 3 cost ten times their arithmetic); the same value to rounding.
-    """
-    return dots_by_components(
-        tuple(v[:, None, :, i] for i in range(3)),  # [B, 1, G]
-        tuple(theta[..., i : i + 1] for i in range(3)),  # [B, k, 1]
-        (b[..., 0], b[..., 1], b[..., 2]),  # [B, k, G]
-    )
-
-
-def dots_by_components(v: tuple, theta: tuple, b: tuple) -> Tensor:
-    """The series of :func:`rotated_dots` on component tensors of any broadcastable layout.
-
-    Parameters
-    ----------
     v, theta, b : tuple of three Tensors
-        The x, y, z components of the directions, of the rotation vectors (radians) and of the
-        baselines (metres), each broadcastable to the output's shape: ``[B, 1, G]``,
-        ``[B, k, 1]``, ``[B, k, G]`` for :func:`rotated_dots`; ``[B, G, 1]``, ``[B, 1, k]``,
-        ``[B, G, k]`` (steps last, which torch's loops vectorise) for :class:`BlockGen`.
+        The x, y, z components of the directions, of the rotation vectors (radians,
+        |θ| ≲ 10⁻⁴) and of the baselines (metres), each broadcastable to the output's shape:
+        ``[B, G, 1]``, ``[B, 1, k]`` and ``[B, G, k]`` in GEN (the steps last: torch vectorises
+        its elementwise loops along the last axis only, and a last axis of 3 or 4 runs them
+        5-8x slower).
 
     Returns
     -------
     Tensor
-        v·b (1 − θ²/2) − θ·(v × b) (1 − θ²/6) + (θ·b)(θ·v)(1/2 − θ²/24), metres; every element
-        by the same operations in the same order whatever the layout, so the same bits.
+        v·b (1 − θ²/2) − θ·(v × b) (1 − θ²/6) + (θ·b)(θ·v)(1/2 − θ²/24), metres: the series of
+        :func:`rotate_rows_small` dotted with b ((θ × v)·b = θ·(v × b)), on component tensors
+        instead of ``[..., 3]`` vectors (torch's reductions over a last axis of 3 cost ten times
+        their arithmetic); the same value to rounding, and the same bits in any layout (the same
+        operations per element).
     """
     vx, vy, vz = v
     tx, ty, tz = theta

@@ -97,3 +97,28 @@ def test_block_gen_equals_the_direct_formulas(statics):
     ref = (disp.flatten(-2) @ st.gauge_jac_t) @ gmap
     assert float(ref.abs().max()) > 1e-10
     np.testing.assert_allclose(mapped, ref, rtol=0, atol=1e-18)
+
+
+def test_rotated_dots_by_components_match_an_exact_rotation():
+    """GEN's component form of (Rᵀ v)·b, steps last, against scipy's exact rotation of the
+    rotation vector (Rᵀ v is v turned by −θ), for arcsecond rotations; the series is exact to
+    θ⁴ ~ 1e-20, so only rounding of the ~10 m baselines remains."""
+    from scipy.spatial.transform import Rotation
+
+    from fullsim.gen import rotated_dots
+
+    rng = np.random.default_rng(11)
+    B, G, k = 3, 4, 6
+    v = rng.standard_normal((B, G, 3))
+    v /= np.linalg.norm(v, axis=-1, keepdims=True)
+    theta = 5e-6 * rng.standard_normal((B, k, 3))
+    b = 10.0 * rng.standard_normal((B, G, k, 3))
+    rot = Rotation.from_rotvec(-theta.reshape(-1, 3)).as_matrix().reshape(B, k, 3, 3)
+    ref = np.einsum("bkij,bgj,bgki->bgk", rot, v, b)  # [B, G, k]
+    t = torch.as_tensor
+    out = rotated_dots(
+        tuple(t(v[:, :, c, None]) for c in range(3)),
+        tuple(t(theta[:, None, :, c]) for c in range(3)),
+        tuple(t(b[..., c]) for c in range(3)),
+    )
+    np.testing.assert_allclose(out.numpy(), ref, rtol=0.0, atol=1e-13)
