@@ -308,6 +308,7 @@ class BlockGen:
         self.base0 = ph.base0
         self.vibrating = static.vib_amplitude_m > 0.0
         self.star_baseline = torch.tensor([0, 1, 2, 0], device=dev)
+        self.v = _direction_components(static)
         if not self.vibrating:
             return
         steps = torch.arange(n_steps, dtype=torch.float64, device=dev) + 0.5
@@ -323,7 +324,6 @@ class BlockGen:
         self.end_s, self.end_c = ph.end_s[..., None], ph.end_c[..., None]  # [B, 6, 3, 1]
         self.end_cos_psi = torch.cos(psi[:, ph.ends]).permute(1, 2, 0).contiguous()  # [6, 3, n]
         self.end_sin_psi = torch.sin(psi[:, ph.ends]).permute(1, 2, 0).contiguous()
-        self.v = _direction_components(static)
 
     def _mapped_table(self, gauge_map: Tensor) -> Tensor:
         """``[B, 2·3N, P]``: the mapped vibration of the lengths, (ℓ − ℓ_still) @ gauge_map, is

@@ -122,3 +122,23 @@ def test_rotated_dots_by_components_match_an_exact_rotation():
         tuple(t(b[..., c]) for c in range(3)),
     )
     np.testing.assert_allclose(out.numpy(), ref, rtol=0.0, atol=1e-13)
+
+
+def test_still_spacecraft_block_and_step_gen_equal_the_direct_formulas(statics):
+    """Without vibration (the narrow-angle and calibration set-ups) both GENs take their
+    short path; it must give the direct formulas' rocking-only truth too."""
+    for su, make in ((statics[0], "step"), (statics[1], "block")):
+        st = su.static._replace(vib_amplitude_m=0.0)
+        if make == "step":
+            frac = (torch.arange(st.n_sub, dtype=torch.float64) + 0.5) / st.n_sub
+            t = st.t0_tile_s[:, None] + (5 + frac) * st.step_s
+            g = StepGen(st, su.geometry)(5)
+            centre = st.t0_tile_s + 5.5 * st.step_s
+        else:
+            t = st.t0_tile_s[:, None] + (torch.arange(3, 6, dtype=torch.float64) + 0.5) * st.step_s
+            g = BlockGen(st, 10, su.geometry)(3, 3)
+            t, centre = t[:, 1:2], t[:, 1]
+            g = g._replace(delay_m=g.delay_m[:, 1:2], gauge_m=g.gauge_m[:, 1])
+        ref_delay, ref_gauge = _direct(st, su.geometry, t, centre)
+        np.testing.assert_allclose(g.delay_m, ref_delay, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(g.gauge_m, ref_gauge, rtol=0, atol=4e-15)
