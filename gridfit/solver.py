@@ -99,7 +99,8 @@ CHI2_SETTLED = 5e-7
 #: A cycle whose ε moved by more than this (relative) is iterated with the old factorisation
 #: (chord steps) to LOOSE_FACTOR × the tolerance only: the next ε depends on the solution to
 #: second order, and the weights will move again.  A smaller move factorises at the new
-#: weights, which are then final: that factorisation serves the formal errors too.
+#: weights, which are final unless a later cycle moves ε again: that factorisation then serves
+#: the formal errors too.
 EPS_FACTORISE_BELOW = 1e-2
 LOOSE_FACTOR = 100.0
 GAUGE_TEXT = (
@@ -658,7 +659,7 @@ def _solve(
     sol.excess_noise_m = eps_m
     sol.extra["excess_noise_settled"] = eps_settled
     if not eps_settled:
-        sol.message += "; the excess noise did not settle in 8 cycles (χ²/dof ≠ 1 with it)"
+        sol.message += "; the excess noise did not settle (χ²/dof with it is not 1)"
     sol.chi2_reduced_formal = chi2_formal
     return sol
 
@@ -736,7 +737,8 @@ def _excess_noise_refit(pb, st, it, max_iterations, tolerance_uas, timings, resi
         ε, m.
     it : _Iterations
     settled : bool
-        False if eight cycles did not bring χ²/dof within :data:`CHI2_SETTLED` of 1.
+        False if the cycles ended (eight of them, or a solution that stopped at
+        ``max_iterations``) without χ²/dof within :data:`CHI2_SETTLED` of 1.
     """
     sigma = pb.d["sigma_m"].to_numpy(np.float64)
     dof = _dof(pb)

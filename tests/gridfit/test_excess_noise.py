@@ -121,7 +121,8 @@ def test_reused_factorisation_gives_the_formal_errors_of_the_converged_state(sma
     monkeypatch.setattr(solver, "EPS_FACTORISE_BELOW", np.inf)
     chords = solve(*args, excess_noise=True)
     assert chords.extra["steps"] != sol.extra["steps"]  # another path to the same fixed point
-    # Both converged to 1e-3 µas; ε settled to 1e-6 relative in both.
+    # Both converged to 1e-3 µas, each with χ²/dof within 5e-7 of 1: with ε² a third or more of
+    # the variance here, δχ²/χ² ≈ 2 (δε/ε) ε²/(σ² + ε²) puts each ε within ~1e-6 of the root.
     assert np.abs(sol.params - chords.params).max() < 2e-3 * solver.UAS_RAD
     assert sol.excess_noise_m == pytest.approx(chords.excess_noise_m, rel=2e-6)
     np.testing.assert_allclose(sol.formal_errors, chords.formal_errors, rtol=1e-5)
@@ -150,3 +151,19 @@ def test_an_excess_that_falls_to_zero_restores_the_file_weights(small, monkeypat
     np.testing.assert_allclose(sol.formal_errors, plain.formal_errors, rtol=1e-9)
     # Both converged to 1e-3 µas: χ² agrees to second order in that (~1e-7 relative here).
     assert sol.chi2_reduced == pytest.approx(plain.chi2_reduced, rel=1e-6)
+
+
+def test_no_factorisation_is_needed_without_formal_errors_or_diagnostics(small, monkeypatch):
+    """A fit stopped at max_iterations right after a poor chord step (which drops the
+    factorisation) returns its state when neither formal errors nor diagnostics are asked for
+    (it used to read the dropped factorisation and fail)."""
+    import gridfit.solver as solver
+
+    monkeypatch.setattr(solver, "CHORD_CONTRACTION", 0.0)  # every chord step counts as poor
+    delays = _delays(small, 37, 0.0)
+    sol = solve(
+        delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori, max_iterations=2,
+        formal_errors=False, diagnostics=False, excess_noise=False,
+    )  # fmt: skip
+    assert not sol.success and sol.extra["steps"] == ["full", "chord"]
+    assert np.all(np.isfinite(sol.params))
