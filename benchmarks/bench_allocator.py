@@ -1,17 +1,21 @@
-"""What Dask's ``MALLOC_TRIM_THRESHOLD_`` costs the surrogate, and what the runner's fix gives back
-(not a test: run by hand on an otherwise idle machine).
+"""What glibc's allocator settings cost the surrogate: Dask's ``MALLOC_TRIM_THRESHOLD_``, the
+runner's fixes (not a test: run by hand on an otherwise idle machine).
 
     .venv/bin/python benchmarks/bench_allocator.py [--batch 512] [--span-s 30] [--repeat 3]
 
 Dask's nanny starts every worker with ``MALLOC_TRIM_THRESHOLD_=65536``.  Setting it freezes
 glibc's mmap threshold at 128 KiB, so each large temporary is mapped afresh and page-faulted in
 (see ``studies.runner._restore_malloc_thresholds``).  This script runs the same surrogate batch
-(nominal configuration, τ = 10 ms, full 30 s observations, one torch thread) in three fresh
+(nominal configuration, τ = 10 ms, full 30 s observations, one torch thread) in five fresh
 processes, one after the other:
 
 - ``plain``: no variable (the baseline of the ratios; what ``bench_sim.py`` measures);
 - ``dask-env``: the variable set, as in a worker before this fix;
-- ``dask-env+fix``: the variable set and the runner's fix applied, as in a worker now.
+- ``dask-env+fix``: the variable set and the thresholds restored (``_restore_malloc_thresholds``),
+  as in a worker before the top pad;
+- ``tuned``: no variable, ``studies.allocator.tune_allocator`` (thresholds and a 256 MiB top
+  pad), as in ``simsim``'s own process now;
+- ``dask-env+tuned``: the variable set and ``tune_allocator``, as in a worker now.
 
 Each reports the best of ``--repeat`` timings, the CPU time split into user and system and
 the minor page faults of the timed call.
@@ -30,9 +34,12 @@ CHILD = r"""
 import json, resource, sys, time
 import torch
 args = json.loads(sys.argv[1])
-if args["fix"]:
+if args["fix"] == "restore":
     from studies.runner import _restore_malloc_thresholds
     assert _restore_malloc_thresholds()
+elif args["fix"] == "tune":
+    from studies.allocator import tune_allocator
+    assert tune_allocator()
 from fastsim.run import simulate_batch_fast
 from fullsim.mission.config import load_config
 from fullsim.mission.schedule import make_schedule
@@ -68,9 +75,11 @@ print(json.dumps(best))
 """
 
 MODES = {
-    "plain": {"env": None, "fix": False},
-    "dask-env": {"env": "65536", "fix": False},
-    "dask-env+fix": {"env": "65536", "fix": True},
+    "plain": {"env": None, "fix": None},
+    "dask-env": {"env": "65536", "fix": None},
+    "dask-env+fix": {"env": "65536", "fix": "restore"},
+    "tuned": {"env": None, "fix": "tune"},
+    "dask-env+tuned": {"env": "65536", "fix": "tune"},
 }
 
 

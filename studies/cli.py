@@ -15,6 +15,7 @@ from typing import Annotated
 import typer
 
 from fullsim.mission.config import Config, ConfigError, load_config
+from studies.allocator import tune_allocator
 
 app = typer.Typer(
     add_completion=False,
@@ -559,6 +560,9 @@ def main(argv: list[str] | None = None) -> None:
     Usage errors (an unknown option, a value of the wrong type) are reported like every other
     input error: one line on stderr, exit status 2.
     """
+    # This process runs the in-process tasks, the grid fit and the embedded scheduler: keep
+    # freed temporaries mapped (studies.allocator; the workers do it in the runner's plugin).
+    tune_allocator()
     try:
         rc = app(args=argv, prog_name="simsim", standalone_mode=False)
     except _usage_errors() as exc:

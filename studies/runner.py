@@ -81,6 +81,7 @@ import pyarrow.parquet as pq
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from fullsim.mission.io import TMP_SUFFIX, atomic_write
+from studies.allocator import _restore_malloc_thresholds, tune_allocator  # noqa: F401
 
 __all__ = [
     "runner_map",
@@ -95,6 +96,7 @@ __all__ = [
     "TaskFailedError",
     "TaskSpec",
     "ThreadLimits",
+    "tune_allocator",
     "cluster_size",
     "collect",
     "fingerprint_sha256",
@@ -431,47 +433,10 @@ def _apply_thread_limits(n_threads: int) -> None:
         threadpoolctl.threadpool_limits(limits=int(n_threads))
 
 
-#: glibc mallopt parameter numbers (malloc.h) and the values of its dynamic steady state on 64-bit.
-_M_TRIM_THRESHOLD, _M_MMAP_THRESHOLD = -1, -3
-_MMAP_THRESHOLD_MAX_BYTES = 32 << 20  # DEFAULT_MMAP_THRESHOLD_MAX
-_TRIM_THRESHOLD_BYTES = 2 * _MMAP_THRESHOLD_MAX_BYTES  # what glibc sets with it
-
-
-def _restore_malloc_thresholds() -> bool:
-    """Undo the effect of ``MALLOC_TRIM_THRESHOLD_`` on glibc's allocator in this process.
-
-    Dask's nanny starts workers with ``MALLOC_TRIM_THRESHOLD_=65536`` so that freed memory goes
-    back to the OS.  Setting any glibc malloc tunable also switches off the *dynamic* mmap
-    threshold, so every array above 128 KiB is then mmap'ed and unmapped afresh and each use of
-    it page-faults its memory in again.  The simulators allocate thousands of such temporaries
-    per simulated second: measured on the 2-core VM, a 512-observation surrogate batch took
-    140x the page faults and 1.45x the time under that variable in one process, and two workers
-    together ran at half speed (benchmarks/README.md).  Setting the thresholds to the
-    values the dynamic rule settles at (32 MiB mmap, 64 MiB trim) gives back the speed of a
-    plain process; memory above 64 MiB at the heap top is still returned to the OS.
-
-    Returns
-    -------
-    bool
-        True if the thresholds were set (the variable was present and the C library is glibc).
-    """
-    if "MALLOC_TRIM_THRESHOLD_" not in os.environ or not sys.platform.startswith("linux"):
-        return False
-    import ctypes
-
-    try:
-        libc = ctypes.CDLL("libc.so.6")
-        mallopt = libc.mallopt
-    except (OSError, AttributeError):  # musl or another C library: nothing to undo
-        return False
-    ok = mallopt(_M_MMAP_THRESHOLD, _MMAP_THRESHOLD_MAX_BYTES) == 1
-    return bool(ok and mallopt(_M_TRIM_THRESHOLD, _TRIM_THRESHOLD_BYTES) == 1)
-
-
 class ThreadLimits(WorkerPlugin):
-    """Worker plugin: give each task ``n_threads`` torch/BLAS threads, and undo the allocator
-    setting of Dask's nanny that makes large temporaries page-fault (see
-    :func:`_restore_malloc_thresholds`).
+    """Worker plugin: give each task ``n_threads`` torch/BLAS threads, and set glibc's allocator
+    so that large temporaries do not page-fault afresh (:func:`tune_allocator`, which also
+    undoes the setting of Dask's nanny, :func:`_restore_malloc_thresholds`).
 
     Parameters
     ----------
@@ -487,7 +452,7 @@ class ThreadLimits(WorkerPlugin):
 
     def setup(self, worker: Any) -> None:
         _apply_thread_limits(self.n_threads)
-        _restore_malloc_thresholds()
+        tune_allocator()
 
 
 # --------------------------------------------------------------------------------------------

@@ -85,12 +85,46 @@ def page_faults_per_allocation() -> float:
     return (resource.getrusage(who).ru_minflt - before) / N_ALLOCS
 
 
+#: Temporaries of :func:`heap_churn_faults`, float64 elements: 3.6–24 MB, the sizes of a
+#: surrogate task's, below glibc's 32 MiB mmap ceiling, so they come from the heap.
+CHURN_ELEMENTS = (900_000, 1_800_000, 450_000, 2_500_000, 3_000_000, 1_200_000)
+
+
+def heap_churn_faults(n_cycles: int = 10) -> float:
+    """Minor page faults per cycle of a simulator-like churn of heap temporaries in this thread.
+
+    Each cycle allocates the arrays of :data:`CHURN_ELEMENTS`, frees the second before the last
+    two are made, then frees all: the freed memory ends at the heap's top, more than the trim
+    threshold, so glibc's defaults hand it back to the OS and the next cycle faults it in again
+    (~2000 faults per cycle measured); with :func:`studies.allocator.tune_allocator` the top pad
+    keeps it (0 measured).  Three cycles first, which may fault whatever the setting.
+    """
+    import resource
+
+    who = getattr(resource, "RUSAGE_THREAD", resource.RUSAGE_SELF)
+
+    def cycle() -> None:
+        first = [np.ones(n) for n in CHURN_ELEMENTS[:4]]
+        del first[1]
+        last = [np.ones(n) for n in CHURN_ELEMENTS[4:]]
+        del first, last
+
+    for _ in range(3):
+        cycle()
+    before = resource.getrusage(who).ru_minflt
+    for _ in range(n_cycles):
+        cycle()
+    return (resource.getrusage(who).ru_minflt - before) / n_cycles
+
+
 def page_fault_report(task: TaskSpec) -> pd.DataFrame:
-    """Page faults per 2 MiB temporary on a worker, with the allocator variable it started with."""
+    """Page faults per 2 MiB temporary and per heap-churn cycle on a worker, with the allocator
+    variable it started with."""
     return pd.DataFrame(
         {
             "task_id": [task.task_id],
             "faults_per_alloc": [page_faults_per_allocation()],
+            "churn_faults_per_cycle": [heap_churn_faults()],
             "malloc_trim_threshold": [os.environ.get("MALLOC_TRIM_THRESHOLD_", "")],
         }
     )

@@ -510,7 +510,57 @@ def fault_scale() -> float:
     return frozen
 
 
-def test_embedded_workers_do_not_page_fault_on_large_temporaries(tmp_path, fault_scale):
+def _control_churn(tuned: bool, in_thread: bool = False) -> float:
+    """Faults per heap-churn cycle in a plain subprocess, with or without tune_allocator()."""
+    env = _env()
+    env.pop("MALLOC_TRIM_THRESHOLD_", None)
+    code = "\n".join(
+        [
+            "import threading",
+            "from studies.allocator import tune_allocator",
+            "from tests import runner_tasks as rt",
+            f"assert tune_allocator() if {tuned} else True",
+            "out = []",
+            "f = lambda: out.append(rt.heap_churn_faults())",
+            f"t = threading.Thread(target=f) if {in_thread} else None",
+            "t.start() if t else f()",
+            "t.join() if t else None",
+            "print(out[0])",
+        ]
+    )
+    out = subprocess.run(
+        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
+    )
+    return float(out.stdout.strip())
+
+
+@pytest.fixture(scope="module")
+def churn_scale() -> float:
+    """The page faults of one heap-churn cycle (tests.runner_tasks.heap_churn_faults) in a plain
+    process: freed temporaries at the heap's top go back to the OS and fault in again.
+    Measured; where the platform does not show it (another libc), the tests that need it skip."""
+    plain = _control_churn(tuned=False)
+    if plain < 200:
+        pytest.skip(f"heap churn does not page-fault here ({plain} per cycle)")
+    return plain
+
+
+@pytest.mark.parametrize("in_thread", [False, True], ids=["main-thread", "other-thread"])
+def test_tune_allocator_keeps_freed_temporaries_mapped(churn_scale, in_thread):
+    # The main arena and a thread's own arena (where a Dask worker runs its tasks) both keep
+    # the churn in mapped pages once the top pad is set; a plain process faults ~2000 per cycle.
+    tuned = _control_churn(tuned=True, in_thread=in_thread)
+    assert tuned < 0.02 * churn_scale, (tuned, churn_scale)
+
+
+def test_tune_allocator_rejects_a_negative_pad():
+    with pytest.raises(ValueError, match="top_pad_bytes = -1"):
+        runner.tune_allocator(-1)
+
+
+def test_embedded_workers_do_not_page_fault_on_large_temporaries(
+    tmp_path, fault_scale, churn_scale
+):
     _run(
         tmp_path / "faults", [TaskSpec(i, "test.faults") for i in range(2)], rt.page_fault_report,
         scheduler=None,
@@ -519,6 +569,8 @@ def test_embedded_workers_do_not_page_fault_on_large_temporaries(tmp_path, fault
     # Our own workers are started without the variable at all.
     assert (report["malloc_trim_threshold"] == "").all()
     assert (report["faults_per_alloc"] < 0.1 * fault_scale).all(), report
+    # ... and the plugin's top pad keeps their freed temporaries mapped.
+    assert (report["churn_faults_per_cycle"] < 0.02 * churn_scale).all(), report
 
 
 def test_oversubscribed_cluster_is_refused(tmp_path, reference):
@@ -534,7 +586,7 @@ def test_oversubscribed_cluster_is_refused(tmp_path, reference):
 
 
 def test_external_scheduler_gives_the_same_result(
-    tmp_path, reference, external_scheduler, fault_scale
+    tmp_path, reference, external_scheduler, fault_scale, churn_scale
 ):
     assert external_scheduler.startswith("tcp://127.0.0.1:")
     result = _run(tmp_path / "run", reference["tasks"], scheduler=external_scheduler)
@@ -557,6 +609,7 @@ def test_external_scheduler_gives_the_same_result(
     report = collect(tmp_path / "faults")
     assert report["malloc_trim_threshold"].tolist() == ["65536"]
     assert report["faults_per_alloc"].iloc[0] < 0.1 * fault_scale, report
+    assert report["churn_faults_per_cycle"].iloc[0] < 0.02 * churn_scale, report
 
 
 def test_progress_bar_counts_skipped_and_run_tasks(tmp_path, reference, capsys):
