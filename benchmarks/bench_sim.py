@@ -31,6 +31,12 @@ avoid, counted from the model (``--device cuda`` counts the same):
   one of the old.)
 
 Each simulator's throughput is reported as the fraction floor time / measured time.
+
+Allocator.  By default the process first sets glibc's allocator as ``simsim`` sets it in its
+own process and in every runner worker (``studies.allocator.tune_allocator``: a 256 MiB top
+pad, so the simulators' freed temporaries are not page-faulted in again), so the figures are
+those of a run; ``--allocator plain`` leaves it alone.  An older commit's package without
+``tune_allocator`` runs plain, as its users ran it; the results record which.
 """
 
 from __future__ import annotations
@@ -168,6 +174,19 @@ def _bench_fast(args, cfg, sched, prim, dev, results, best_b, n_obs_nominal) -> 
               f"({floor_fast:.0f} ns per step)", flush=True)  # fmt: skip
 
 
+def _set_allocator(mode: str) -> str:
+    """Set glibc's allocator as ``simsim`` does in its processes (``mode`` "tuned") and say what
+    was done: "tuned", "plain", or "plain (no tune_allocator in this package)" for an older
+    commit's package, which its users ran untuned."""
+    if mode == "plain":
+        return "plain"
+    try:
+        from studies.allocator import tune_allocator
+    except ImportError:
+        return "plain (no tune_allocator in this package)"
+    return "tuned" if tune_allocator() else "plain (not glibc)"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter spans (a smoke run)")
@@ -181,9 +200,17 @@ def main() -> None:
         action="store_true",
         help="the full simulator only (e.g. to time an older commit's package with this script)",
     )
+    ap.add_argument(
+        "--allocator",
+        choices=("tuned", "plain"),
+        default="tuned",
+        help="tuned: glibc's allocator as simsim's processes and workers set it "
+        "(studies.allocator.tune_allocator), where the package has it; plain: untouched",
+    )
     args = ap.parse_args()
     dev = args.device
     torch.set_num_threads(1)
+    allocator = _set_allocator(args.allocator)
     span = args.span_s or (0.3 if args.quick else 1.0)
     base = load_config("configs/nominal.toml")
     # Enough tiles for the largest batch (~12.8 observations per tile).
@@ -204,6 +231,7 @@ def main() -> None:
         },
         "span_s": span,
         "device": dev,
+        "allocator": allocator,
         "primitives_ns": primitive_costs(dev),
         "full": {},
         "fast": {},
