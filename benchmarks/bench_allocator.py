@@ -5,7 +5,7 @@ runner's fixes (not a test: run by hand on an otherwise idle machine).
 
 Dask's nanny starts every worker with ``MALLOC_TRIM_THRESHOLD_=65536``.  Setting it freezes
 glibc's mmap threshold at 128 KiB, so each large temporary is mapped afresh and page-faulted in
-(see ``studies.runner._restore_malloc_thresholds``).  This script runs the same surrogate batch
+(see ``studies.allocator._restore_malloc_thresholds``).  This script runs the same surrogate batch
 (nominal configuration, τ = 10 ms, full 30 s observations, one torch thread) in five fresh
 processes, one after the other:
 
@@ -35,7 +35,7 @@ import json, resource, sys, time
 import torch
 args = json.loads(sys.argv[1])
 if args["fix"] == "restore":
-    from studies.runner import _restore_malloc_thresholds
+    from studies.allocator import _restore_malloc_thresholds
     assert _restore_malloc_thresholds()
 elif args["fix"] == "tune":
     from studies.allocator import tune_allocator

@@ -2,9 +2,10 @@
 
 In: nothing but this process's C library.  Out: :func:`tune_allocator`, called by the runner in
 its worker processes and by ``simsim`` in its own, so that the simulators' large temporaries
-stay in pages already mapped; :func:`_restore_malloc_thresholds`, which undoes the cost of
-Dask's ``MALLOC_TRIM_THRESHOLD_``.  Both do nothing off Linux/glibc.  Imports nothing heavy: the
-command line calls it before any subcommand loads its packages.
+stay in pages already mapped; :func:`_restore_malloc_thresholds`, the earlier fix (the
+thresholds only, undoing Dask's ``MALLOC_TRIM_THRESHOLD_``), kept for the comparison of
+``benchmarks/bench_allocator.py``.  Both do nothing off Linux/glibc.  Imports nothing heavy:
+the command line calls it before any subcommand loads its packages.
 """
 
 from __future__ import annotations

@@ -81,7 +81,7 @@ import pyarrow.parquet as pq
 from distributed.diagnostics.plugin import WorkerPlugin
 
 from fullsim.mission.io import TMP_SUFFIX, atomic_write
-from studies.allocator import _restore_malloc_thresholds, tune_allocator  # noqa: F401
+from studies.allocator import tune_allocator
 
 __all__ = [
     "runner_map",
@@ -436,7 +436,7 @@ def _apply_thread_limits(n_threads: int) -> None:
 class ThreadLimits(WorkerPlugin):
     """Worker plugin: give each task ``n_threads`` torch/BLAS threads, and set glibc's allocator
     so that large temporaries do not page-fault afresh (:func:`tune_allocator`, which also
-    undoes the setting of Dask's nanny, :func:`_restore_malloc_thresholds`).
+    undoes the setting of Dask's nanny, ``studies.allocator._restore_malloc_thresholds``).
 
     Parameters
     ----------
