@@ -180,10 +180,18 @@ def _set_allocator(mode: str) -> str:
     commit's package, which its users ran untuned."""
     if mode == "plain":
         return "plain"
-    try:
-        from studies.allocator import tune_allocator
-    except ImportError:
+    import importlib.util
+
+    import studies
+
+    # The package's own module only: with PYTHONPATH on an older tree, an editable install's
+    # finder would still resolve a module that tree lacks from the installed checkout.
+    spec = importlib.util.find_spec("studies.allocator")
+    own = spec is not None and spec.origin is not None
+    if not own or os.path.dirname(spec.origin) != os.path.dirname(studies.__file__):
         return "plain (no tune_allocator in this package)"
+    from studies.allocator import tune_allocator
+
     return "tuned" if tune_allocator() else "plain (not glibc)"
 
 
