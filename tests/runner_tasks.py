@@ -96,7 +96,7 @@ def heap_churn_faults(n_cycles: int = 10) -> float:
     Each cycle allocates the arrays of :data:`CHURN_ELEMENTS`, frees the second before the last
     two are made, then frees all: the freed memory ends at the heap's top, more than the trim
     threshold, so glibc's defaults hand it back to the OS and the next cycle faults it in again
-    (~2000 faults per cycle measured); with :func:`studies.allocator.tune_allocator` the top pad
+    (~3000 faults per cycle measured); with :func:`studies.allocator.tune_allocator` the top pad
     keeps it (0 measured).  Three cycles first, which may fault whatever the setting.
     """
     import resource

@@ -511,26 +511,26 @@ def fault_scale() -> float:
 
 
 def _control_churn(tuned: bool, in_thread: bool = False) -> float:
-    """Faults per heap-churn cycle in a plain subprocess, with or without tune_allocator()."""
+    """Faults per heap-churn cycle in a plain subprocess, with or without tune_allocator(),
+    measured in the main thread or in a thread of its own (its own arena)."""
     env = _env()
     env.pop("MALLOC_TRIM_THRESHOLD_", None)
-    code = "\n".join(
-        [
-            "import threading",
-            "from studies.allocator import tune_allocator",
-            "from tests import runner_tasks as rt",
-            f"assert tune_allocator() if {tuned} else True",
-            "out = []",
-            "f = lambda: out.append(rt.heap_churn_faults())",
-            f"t = threading.Thread(target=f) if {in_thread} else None",
-            "t.start() if t else f()",
-            "t.join() if t else None",
-            "print(out[0])",
+    lines = ["import threading", "from tests import runner_tasks as rt", "out = []"]
+    if tuned:
+        lines += ["from studies.allocator import tune_allocator", "assert tune_allocator()"]
+    if in_thread:
+        lines += [
+            "t = threading.Thread(target=lambda: out.append(rt.heap_churn_faults()))",
+            "t.start()",
+            "t.join()",
         ]
-    )
+    else:
+        lines.append("out.append(rt.heap_churn_faults())")
+    lines.append("print(out[0])")
     out = subprocess.run(
-        [sys.executable, "-c", code], env=env, capture_output=True, text=True, check=True
-    )
+        [sys.executable, "-c", "\n".join(lines)],
+        env=env, capture_output=True, text=True, check=True,
+    )  # fmt: skip
     return float(out.stdout.strip())
 
 
@@ -548,7 +548,7 @@ def churn_scale() -> float:
 @pytest.mark.parametrize("in_thread", [False, True], ids=["main-thread", "other-thread"])
 def test_tune_allocator_keeps_freed_temporaries_mapped(churn_scale, in_thread):
     # The main arena and a thread's own arena (where a Dask worker runs its tasks) both keep
-    # the churn in mapped pages once the top pad is set; a plain process faults ~2000 per cycle.
+    # the churn in mapped pages once the top pad is set; a plain process faults ~3000 per cycle.
     tuned = _control_churn(tuned=True, in_thread=in_thread)
     assert tuned < 0.02 * churn_scale, (tuned, churn_scale)
 
