@@ -32,6 +32,10 @@ avoid, counted from the model (``--device cuda`` counts the same):
 
 Each simulator's throughput is reported as the fraction floor time / measured time.
 
+Repeats.  ``--repeat N`` times every simulator call N times and keeps the fastest, as the
+primitives are (best of five): on a shared host the noise only ever adds time, so the best of
+a few calls is the figure that moves least between runs (the results record N).
+
 Allocator.  By default the process first sets glibc's allocator as ``simsim`` sets it in its
 own process and in every runner worker (``studies.allocator.tune_allocator``: a 256 MiB top
 pad, so the simulators' freed temporaries are not page-faulted in again), so the figures are
@@ -145,7 +149,8 @@ def _bench_fast(args, cfg, sched, prim, dev, results, best_b, n_obs_nominal) -> 
         rt, ra, gm = _rows(sched, args.fast_batch)
         simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2], device=dev)
         dt, res = _time(
-            lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm, device=dev)
+            lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm, device=dev),
+            args.repeat,
         )
         rate = res.obs_ms / dt
         floor_fast = floors_ns(cfg, prim, float(tau))["fast_ns_per_obs_step"]
@@ -202,6 +207,13 @@ def main() -> None:
     ap.add_argument("--batches", default="1,64,512", help="fullsim batch sizes")
     ap.add_argument("--fast-batch", type=int, default=512, help="surrogate batch size")
     ap.add_argument("--device", default="cpu", help="cpu or cuda")
+    ap.add_argument(
+        "--repeat",
+        type=int,
+        default=1,
+        help="time every simulator call this many times and keep the fastest (a noisy host "
+        "only adds time, so the best of a few is the steadiest figure; default 1)",
+    )
     ap.add_argument("--out", default="benchmarks/sim_results.json")
     ap.add_argument(
         "--full-only",
@@ -216,6 +228,8 @@ def main() -> None:
         "(studies.allocator.tune_allocator), where the package has it; plain: untouched",
     )
     args = ap.parse_args()
+    if args.repeat < 1:
+        ap.error(f"--repeat must be at least 1, got {args.repeat}")
     dev = args.device
     torch.set_num_threads(1)
     allocator = _set_allocator(args.allocator)
@@ -238,6 +252,7 @@ def main() -> None:
             "loadavg_start": os.getloadavg(),
         },
         "span_s": span,
+        "repeat": args.repeat,
         "device": dev,
         "allocator": allocator,
         "primitives_ns": primitive_costs(dev),
@@ -250,7 +265,9 @@ def main() -> None:
     for b in batches:
         rt, ra, gm = _rows(sched, b)
         simulate_batch(cfg, 1, rt.iloc[:1], ra.iloc[:1], gm[:1], device=dev)  # warm-up
-        dt, res = _time(lambda rt=rt, ra=ra, gm=gm: simulate_batch(cfg, 1, rt, ra, gm, device=dev))
+        dt, res = _time(
+            lambda rt=rt, ra=ra, gm=gm: simulate_batch(cfg, 1, rt, ra, gm, device=dev), args.repeat
+        )
         rate = res.obs_ms / dt
         frac = floor_full * 1e-9 * rate
         results["full"][str(b)] = {"obs_ms": res.obs_ms, "wall_s": dt, "obs_ms_per_s": rate,

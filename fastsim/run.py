@@ -21,6 +21,7 @@ import math
 import numpy as np
 import pandas as pd
 import torch
+from torch import Tensor
 
 from fastsim.law import WhiteLightLaw, load_law
 from fullsim.batch import BatchResult, delay_table, prepare_batch
@@ -61,22 +62,22 @@ CHUNK_STEPS = 50
 
 def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, clos_max):
     """GEN, PERT and DP for the k steps from ``j0`` (normals ``z[name] [B, k, ...]``, walks
-    ``walk`` from :func:`_block_walk`, ``white`` = (R of :func:`fullsim.whpert.mapped_white_factor`,
-    the first step's 38 gauge normals ``[B, 38]`` or None after the first chunk)); returns the
-    regularised delay of every step of the chunk and its true value ``[B, k]``, and raises
-    ``clos_max`` in place.
+    ``walk`` from :func:`_block_walk` sliced to the chunk, ``white`` = (R of
+    :func:`fullsim.whpert.mapped_white_factor`, the first step's 38 gauge normals ``[B, 38]``
+    or None after the first chunk)); returns the regularised delay of every step of the chunk
+    and its true value ``[B, k]``, and raises ``clos_max`` in place.
 
     The first step of an observation is solved from explicit gauge lengths; every later step
     takes them mapped by DP's linear map (:meth:`fullsim.dp.Processing.gauge_map`), applied to
-    each part of the measurement separately (the truth's tabulated sinusoids in GEN, the white
-    errors and the walks in WHPERT): no ``[B, k, 38]`` gauge array is formed, and the white
-    errors are drawn in the map's own dimension (``z["gauge_mapped"] [B, k, r]``, r = 17).
+    each part of the measurement separately and summed in one product per observation
+    (:func:`_mapped_gauges`: the truth's tabulated sinusoids, the walks' knots, the
+    linearisation offset), to which the white errors drawn in the map's own dimension are
+    added (``z["gauge_mapped"] [B, k, r]``, r = 17): no ``[B, k, 38]`` gauge array is formed.
     """
-    walk_lines, walk_gauges, walk_first = walk
+    walk_lines, walk_knots, walk_first = walk
     k = walk_lines.shape[1]
     d_exp = torch.empty(walk_lines.shape[:2], dtype=walk_lines.dtype, device=walk_lines.device)
-    gauge_map = proc.gauge_map()
-    g = gen(j0, k, gauge_map=gauge_map)
+    g = gen(j0, k, gauges=False)
     # PERT: the delay line sits on the true delay; measured = metrology + white light.
     line_meas, roll_meas = line_metrology(
         su, g.delay_m[..., :3], g.roll_rad, walk_lines, z["line"], z["roll"], white_scale=scale
@@ -92,10 +93,11 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, c
         torch.maximum(clos_max, closure, out=clos_max)
     if k > first:
         s = slice(first, k)
-        gauges = g.gauge_m[:, s] + gauge_errors_mapped(
-            su, white_factor, walk_gauges[:, s], z["gauge_mapped"][:, s], white_scale=scale
+        rest = _mapped_gauges(gen, proc, j0 + first, walk_knots, first)
+        resid = gauge_errors_mapped(
+            su, white_factor, rest, z["gauge_mapped"][:, s], white_scale=scale
         )
-        d_exp[:, s], closure = proc.step_block(gauges, guides[:, s], roll_meas[:, s])
+        d_exp[:, s], closure = proc.step_block(resid, guides[:, s], roll_meas[:, s])
         torch.maximum(clos_max, closure.max(dim=1).values, out=clos_max)
     # ⟨d_line,meas⟩ + δd_wl − ⟨d_expected⟩ over one step, then + B_reg·S_cat.
     diff = (line_meas[..., 0] - d_exp) + sig_wl[:, None, 0] * z["white_light"][..., 0]
@@ -103,19 +105,52 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, c
     return dreg, g.delay_m[..., 0] - g.delay_m[..., 3]
 
 
+def _mapped_gauges(gen, proc, j0: int, knots, first: int) -> Tensor:
+    """``[B, P, k]``: the mapped gauges of the steps ``j0 …`` (the chunk's from ``first``)
+    without their white errors, minus DP's linearisation offset, steps last.
+
+    Every part is linear in something tabulated, so all are one product per observation,
+    [table_t | knots − offset | knot steps] @ [ψ; one-hot; weights]: the vibration
+    (:meth:`fullsim.gen.BlockGen.mapped_operands`), and the walk, whose value at a step is its
+    interval's start knot plus w times the knots' difference (the mapped knots of
+    :func:`_block_walk`; the offset of :meth:`fullsim.dp.Processing.mapped_offset` is taken
+    off the start knots, whose weights are exactly 1).
+    """
+    start_t, step_t, q, w = knots
+    q, w = q[first:], w[first:]
+    lo, n, k = int(q[0]), int(q[-1]) - int(q[0]) + 1, len(q)
+    sel = np.zeros((2 * n, k))
+    cols = np.arange(k)
+    sel[q - lo, cols] = 1.0
+    sel[n + q - lo, cols] = w
+    dev = start_t.device
+    left = [start_t[..., lo : lo + n] - proc.mapped_offset()[..., None], step_t[..., lo : lo + n]]
+    right = [torch.as_tensor(sel, device=dev)]
+    ops = gen.mapped_operands(proc.gauge_map())
+    if ops is not None:
+        table_t, psi_t = ops
+        left.insert(0, table_t)
+        right.insert(0, psi_t[:, j0 : j0 + k])
+    left_t = torch.cat(left, dim=2)  # [B, P, 2·3N + 2n]
+    # One product per observation (bmm), so no row depends on the batch size.
+    return torch.bmm(left_t, torch.cat(right, dim=0).expand(left_t.shape[0], -1, -1))
+
+
 def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk, gauge_map):
     """Walks at the centres of steps ``j0 … j0 + k − 1``: the bridge is advanced knot by knot
     (``z_walk[:, q]`` for the q-th knot of the block) as the step loop would, and every step
-    interpolated between its two knots at once.
+    interpolated between its two knots.
 
     Returns
     -------
     lines : Tensor[B, k, 3]
         The delay-line channels, m.
-    gauges : Tensor[B, k, P]
-        The gauge channels mapped by ``gauge_map [38, P]``: a walk is linear between knots, so
-        the knots and their differences are mapped (one product per observation) and then
-        interpolated.
+    knots : (Tensor[B, P, n_knots], Tensor[B, P, n_knots], ndarray[k], ndarray[k])
+        The gauge channels mapped by ``gauge_map [38, P]`` at the block's knots (interval
+        starts) and their differences to the next knot, steps last, with every step's interval
+        q and weight w: a walk is linear between knots, so the knots are mapped (one product
+        per observation) and the steps interpolated as start[q] + w · difference[q] inside
+        :func:`_mapped_gauges`'s product.
     first : Tensor[B, 38] or None
         The gauge channels at step 0 (``j0 == 0``), for the first step's explicit gauges.
     """
@@ -130,18 +165,18 @@ def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk
     t_s = (steps + 0.5) * tau * 1e-3
     t_k = np.asarray(times)
     dev = knots.device
-    w = torch.as_tensor((t_s - t_k[q]) / (t_k[q + 1] - t_k[q]), device=dev)[None, :, None]
-    q = torch.as_tensor(q, device=dev)
+    w_np = (t_s - t_k[q]) / (t_k[q + 1] - t_k[q])
+    w = torch.as_tensor(w_np, device=dev)[None, :, None]
+    q_t = torch.as_tensor(q, device=dev)
     start, step = knots[:, :-1], knots[:, 1:] - knots[:, :-1]  # [B, n_knots, 41]
     ends = torch.cat([start[..., :N_GAUGE], step[..., :N_GAUGE]], dim=1)
-    mapped = ends @ gauge_map.expand(ends.shape[0], -1, -1)  # [B, 2 n_knots, P]
+    mapped = (ends @ gauge_map.expand(ends.shape[0], -1, -1)).transpose(1, 2)  # [B, P, 2 n]
     n_knots = start.shape[1]
-    gauges = mapped[:, :n_knots].index_select(1, q) + w * mapped[:, n_knots:].index_select(1, q)
-    lines = start[..., N_GAUGE:].index_select(1, q) + w * step[..., N_GAUGE:].index_select(1, q)
+    lines = start[..., N_GAUGE:].index_select(1, q_t) + w * step[..., N_GAUGE:].index_select(1, q_t)
     first = None
     if j0 == 0:
         first = start[:, 0, :N_GAUGE] + w[:, 0] * step[:, 0, :N_GAUGE]
-    return lines, gauges, first
+    return lines, (mapped[..., :n_knots], mapped[..., n_knots:], q, w_np), first
 
 
 def simulate_batch_fast(
@@ -225,12 +260,13 @@ def simulate_batch_fast(
         z["roll"] = nz.draw("roll", (k,))
         z["white_light"] = nz.draw("white_light", (k, 3))
         z_walk = nz.draw("walk", (-(-k // knot), N_WALK))
-        lines, gauges, first = _block_walk(
+        lines, knots, first = _block_walk(
             su.walk, j0, k, knot, n_steps, tau, z_walk, proc.gauge_map()
         )
         for c0 in range(0, k, chunk):
             sl = slice(c0, min(c0 + chunk, k))
-            walk = (lines[:, sl], gauges[:, sl], first if j0 + c0 == 0 else None)
+            walk = (lines[:, sl], (*knots[:2], knots[2][sl], knots[3][sl]),
+                    first if j0 + c0 == 0 else None)  # fmt: skip
             white = (white_factor, z_gauge0 if j0 + c0 == 0 else None)
             d, t = _chunk(su, gen, proc, j0 + c0, {n: v[:, sl] for n, v in z.items()}, walk,
                           white, sig_wl, scale, clos_max)  # fmt: skip

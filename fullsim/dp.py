@@ -376,8 +376,30 @@ class Processing:
             self._block = None
         return self._map[1]
 
+    def mapped_offset(self) -> Tensor:
+        """``[B, P]``: the gauge lengths of :meth:`step_block`'s linearisation point, relative to
+        the still as-built structure's and mapped by :meth:`gauge_map` (m).
+
+        The point is the solution x_ref of the observation's first step (it converged from the
+        design), taken relative to the still lengths (nanometres) so the products keep their
+        precision; the caller subtracts it from the mapped measured gauges (the map is linear,
+        so it may do so in any part of the measurement: the surrogate folds it into the walks'
+        knots).  Valid once the first step has gone through :meth:`step`.
+        """
+        if self.first:
+            raise RuntimeError("the linearisation point is the first step's solution: step() first")
+        if self._map is None:
+            raise RuntimeError("the offset is mapped by gauge_map(): call it first")
+        if self._block is None:
+            proj = self._map[1]
+            x_ref = self.state.positions_m
+            rel = self.solver.lengths(x_ref) - self.setup.static.gauge0_m
+            offset = (rel[:, None] @ proj.expand(x_ref.shape[0], -1, -1))[:, 0]
+            self._block = (offset, baselines(x_ref, self.setup.geometry))
+        return self._block[0]
+
     def step_block(
-        self, gauge_mapped_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor
+        self, gauge_resid_t_m: Tensor, guide_meas_m: Tensor, roll_meas_rad: Tensor
     ) -> tuple[Tensor, Tensor]:
         """DP steps 1–4 for k steps at once (the surrogate, whose steps have no feedback).
 
@@ -392,10 +414,11 @@ class Processing:
 
         Parameters
         ----------
-        gauge_mapped_m : Tensor[B, k, 18]
-            Measured gauge lengths minus those of the still as-built structure, mapped by
-            :meth:`gauge_map` (m): the map is linear, so the caller applies it to each part of
-            the measurement (vibration, white errors, walks).
+        gauge_resid_t_m : Tensor[B, P, k]
+            The measured gauge lengths mapped by :meth:`gauge_map`, minus
+            :meth:`mapped_offset` (those of x_ref), with the steps last (m): the map is linear,
+            so the caller applies it to each part of the measurement (vibration, white errors,
+            walks) and sums them in one product.
         guide_meas_m : Tensor[B, k, 2]
         roll_meas_rad : Tensor[B, k]
 
@@ -408,26 +431,18 @@ class Processing:
         if self._map is None:
             raise RuntimeError("step_block takes gauges mapped by gauge_map()")
         proj = self._map[1]
-        if self._block is None:
-            # The linearisation point: the first step's solution (it converged from the design).
-            # Taken relative to the still structure's lengths (nanometres), so the products keep
-            # their precision: the gauges come mapped the same way.
-            x_ref = self.state.positions_m
-            rel = self.solver.lengths(x_ref) - self.setup.static.gauge0_m
-            offset = rel[:, None] @ proj.expand(x_ref.shape[0], -1, -1)
-            self._block = (offset, baselines(x_ref, self.setup.geometry)[:, None])
-        offset, base_ref = self._block
+        self.mapped_offset()
+        base_ref = self._block[1]  # [B, 3, 3]: baseline i, component c
         n_iter = self._map[0]
-        out = gauge_mapped_m - offset  # [B, k, 18]: residuals about x_ref, mapped
+        out = gauge_resid_t_m  # [B, P, k]: residuals about x_ref, mapped
         n_resid = proj.shape[-1] - 10
-        post = out[..., :n_resid]
-        closure = torch.sqrt(torch.sum(post * post, dim=-1) / proj.shape[0])
+        post = out[:, :n_resid]
+        closure = torch.sqrt(torch.sum(post * post, dim=1) / proj.shape[0])
         # Component by component with the steps last (torch vectorises its loops along the
         # last axis; a last axis of 2 or 3 runs them 5-8x slower): baselines [B, xyz, i, k],
-        # directions [B, i, 1], angles [B, 1, k]; every element by the operations of the
-        # [B, k, ...] form, so the same bits.
-        moves = out[..., n_resid : n_resid + 9].transpose(1, 2).unflatten(1, (3, 3))
-        base = base_ref[:, 0].transpose(1, 2)[..., None] + moves.transpose(1, 2)
+        # directions [B, i, 1], angles [B, 1, k].
+        moves = out[:, n_resid : n_resid + 9].unflatten(1, (3, 3))  # [B, i, c, k]
+        base = base_ref.transpose(1, 2)[..., None] + moves.transpose(1, 2)  # [B, c, i, k]
         s_cat = self.setup.s_cat_body[..., None]  # [B, 3, 3, 1]
         s_c = tuple(s_cat[:, :, c] for c in range(3))
         guide = guide_meas_m.transpose(1, 2)  # [B, G, k]

@@ -315,7 +315,8 @@ class BlockGen:
         psi = (steps * static.step_s)[:, None, None] * ph.w  # [n, N, 3]
         self.cos_psi, self.sin_psi = torch.cos(psi).flatten(-2), torch.sin(psi).flatten(-2)
         self.gauge_s, self.gauge_c = ph.gauge_s, ph.gauge_c  # [B, 3N]
-        self.psi = torch.cat([self.cos_psi, self.sin_psi], dim=-1)  # [n, 2·3N]
+        # [cos ψ | sin ψ] with the steps last, the right operand of the mapped products.
+        self.psi_t = torch.cat([self.cos_psi, self.sin_psi], dim=-1).T.contiguous()  # [2·3N, n]
         self._mapped = None
         # Sub-step vibration of the baseline end points only: [start, end] per interferometer,
         # with the steps last ([6, 3, n]): the truth is evaluated component by component on
@@ -325,39 +326,48 @@ class BlockGen:
         self.end_cos_psi = torch.cos(psi[:, ph.ends]).permute(1, 2, 0).contiguous()  # [6, 3, n]
         self.end_sin_psi = torch.sin(psi[:, ph.ends]).permute(1, 2, 0).contiguous()
 
-    def _mapped_table(self, gauge_map: Tensor) -> Tensor:
-        """``[B, 2·3N, P]``: the mapped vibration of the lengths, (ℓ − ℓ_still) @ gauge_map, is
-        [cos ψⱼ | sin ψⱼ] @ table, with table = [A sin θ ⊙ J; A cos θ ⊙ J] @ gauge_map per
-        observation (J the gauges' Jacobian at the still structure)."""
+    def mapped_operands(self, gauge_map: Tensor) -> tuple[Tensor, Tensor] | None:
+        """The mapped vibration of the gauge lengths as one product, steps last.
+
+        (ℓ − ℓ_still) @ gauge_map at the steps j0 … j0 + k − 1 is ``table_t @ psi_t[:, j0 :
+        j0 + k]``: ℓ − ℓ_still = [A sin θ | A cos θ] ⊙ [cos ψⱼ | sin ψⱼ] @ J (J the gauges'
+        Jacobian at the still structure), so table_t = ([A sin θ ⊙ J; A cos θ ⊙ J] @
+        gauge_map)ᵀ per observation, built once per map.
+
+        Parameters
+        ----------
+        gauge_map : Tensor[M, P]
+            DP's linear map of the gauges (:meth:`fullsim.dp.Processing.gauge_map`).
+
+        Returns
+        -------
+        (table_t, psi_t) : (Tensor[B, P, 2·3N], Tensor[2·3N, n_steps]), or None
+            None for a still structure (its mapped vibration is zero).
+        """
+        if not self.vibrating:
+            return None
         if self._mapped is None or self._mapped[0] is not gauge_map:
-            st = self.static
-            jm = st.gauge_jac_t @ gauge_map  # [3N, P]
+            jm = self.static.gauge_jac_t @ gauge_map  # [3N, P]
             table = torch.cat(
                 [self.gauge_s[:, :, None] * jm, self.gauge_c[:, :, None] * jm], dim=1
             )  # [B, 2·3N, P]
-            self._mapped = (gauge_map, table)
-        return self._mapped[1]
+            self._mapped = (gauge_map, table.transpose(1, 2).contiguous())
+        return self._mapped[1], self.psi_t
 
-    def _gauges(self, j0: int, k: int, gauge_map: Tensor | None) -> Tensor:
-        """Gauge lengths ``[B, k, M]`` of the vibrating structure, or (ℓ − ℓ_still) @ gauge_map
-        ``[B, k, P]``."""
+    def _gauges(self, j0: int, k: int) -> Tensor:
+        """Gauge lengths ``[B, k, M]`` of the vibrating structure."""
         B = self.gauge_s.shape[0]
-        if gauge_map is not None:
-            # One product per observation (bmm), so no row depends on the batch size (one
-            # GEMM over the whole batch would round its edge blocks differently).
-            return self.psi[j0 : j0 + k].expand(B, -1, -1) @ self._mapped_table(gauge_map)
         cp, sp = self.cos_psi[j0 : j0 + k], self.sin_psi[j0 : j0 + k]  # [k, 3N]
         disp = self.gauge_s[:, None] * cp + self.gauge_c[:, None] * sp  # [B, k, 3N]
         gauges = torch.addmm(self.static.gauge0_m, disp.flatten(0, 1), self.static.gauge_jac_t)
         return gauges.view(B, k, -1)
 
-    def __call__(self, j0: int, k: int, gauge_map: Tensor | None = None) -> GenOut:
+    def __call__(self, j0: int, k: int, gauges: bool = True) -> GenOut:
         """Truth of the steps ``j0 … j0 + k − 1``.
 
-        With ``gauge_map [M, P]`` the gauge lengths are returned relative to the still
-        structure's and mapped, ``gauge_m [B, k, P]`` = (ℓ − ℓ_still) @ gauge_map: the map is
-        applied to the tabulated sinusoids once per batch (:meth:`_mapped_table`), so a step
-        costs one product of 2·3N numbers per output.
+        With ``gauges=False`` the gauge lengths are not evaluated (``gauge_m`` is None): the
+        surrogate takes them mapped by DP's linear map, as the product of
+        :meth:`mapped_operands`.
         """
         st = self.static
         dev = st.t0_tile_s.device
@@ -366,20 +376,20 @@ class BlockGen:
         # Component by component with the steps last: angles 3 × [B, k], baselines [B, 3, 3, k].
         ang = rocking_components(t, st.rock_amplitude_rad, st.rock_slot_s)  # 3 × [B, k]
         B = t.shape[0]
+        lengths = None
         if not self.vibrating:
             base = self.base0[..., None].expand(B, -1, -1, k)
-            if gauge_map is None:
-                gauges = st.gauge0_m.expand(B, k, -1)
-            else:
-                gauges = st.gauge0_m.new_zeros(B, k, gauge_map.shape[-1])
+            if gauges:
+                lengths = st.gauge0_m.expand(B, k, -1)
         else:
             vib = (
                 self.end_s * self.end_cos_psi[..., j0 : j0 + k]
                 + self.end_c * self.end_sin_psi[..., j0 : j0 + k]
             )  # [B, 6, 3, k]
             base = self.base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, k]
-            gauges = self._gauges(j0, k, gauge_map)
-        return GenOut(_truth_delays(self.v, ang, base, self.star_baseline), gauges, ang[0])
+            if gauges:
+                lengths = self._gauges(j0, k)
+        return GenOut(_truth_delays(self.v, ang, base, self.star_baseline), lengths, ang[0])
 
 
 def _direction_components(static: GenStatic) -> tuple[Tensor, Tensor, Tensor]:

@@ -433,33 +433,34 @@ def mapped_white_factor(gauge_map: Tensor) -> tuple[Tensor, Tensor]:
 
 
 def gauge_errors_mapped(
-    setup: BatchSetup, white_factor: Tensor, walk_mapped_m: Tensor, w_gauge: Tensor,
+    setup: BatchSetup, white_factor: Tensor, rest_t_m: Tensor, w_gauge: Tensor,
     white_scale: float,
 ) -> Tensor:  # fmt: skip
-    """The gauge part of :func:`metrology`'s errors (white and walk) under DP's linear map.
+    """The gauges' white errors of :func:`metrology` under DP's linear map, added to the rest of
+    the mapped measurement, steps last.
 
     Parameters
     ----------
     setup : fullsim.batch.BatchSetup
     white_factor : Tensor[r, P]
         R of :func:`mapped_white_factor`: the white errors σ z W are drawn as σ w R.
-    walk_mapped_m : Tensor[B, k, P]
-        The gauge walks of the steps, already mapped (a walk is linear between its knots, so
-        it is mapped once per knot), m.
+    rest_t_m : Tensor[B, P, k]
+        The rest of the mapped gauges of the steps (the surrogate's: vibration, walks and the
+        linearisation offset, one product per chunk), steps last, m.
     w_gauge : Tensor[B, k, r]
-        Standard normals (the stream ``gauge_mapped``).
+        Standard normals (the stream ``gauge_mapped``), in the order they are drawn.
     white_scale : float
         As in :func:`metrology`.
 
     Returns
     -------
-    Tensor[B, k, P]
-        (σ_gauge · white_scale · w) @ R + walk_mapped_m, m; one batched product per
-        observation, so no row depends on the batch size.
+    Tensor[B, P, k]
+        rest_t_m + ((σ_gauge · white_scale · w) @ R)ᵀ, m; one batched product per observation,
+        so no row depends on the batch size.
     """
     sigma = setup.cfg.errors.gauge_white_m * white_scale
-    mapped = (sigma * white_factor).expand(w_gauge.shape[0], -1, -1)
-    return torch.baddbmm(walk_mapped_m, w_gauge, mapped)
+    mapped_t = (sigma * white_factor).T.expand(w_gauge.shape[0], -1, -1)  # [B, P, r]
+    return torch.baddbmm(rest_t_m, mapped_t, w_gauge.transpose(1, 2))
 
 
 def field_error_m(field_error, offset_az: np.ndarray, offset_el: np.ndarray) -> np.ndarray:

@@ -55,7 +55,7 @@ _META_KEY = b"simsim"
 #: changes no number (docs, refactoring) leaves a long run resumable.
 #: ``tests/architecture/test_model_version.py`` fails when the test configuration's delays
 #: change while this stays the same.
-MODEL_VERSION = "2026.12.6"
+MODEL_VERSION = "2026.12.7"
 
 
 @functools.lru_cache(maxsize=1)

@@ -141,10 +141,11 @@ def test_surrogate_applies_one_over_sqrt_tau(batch, monkeypatch, tau, integratio
         seen["gauge"].append((g - gauge_true - walk_m).numpy())
         return g
 
-    def spy_mapped(setup, white_factor, walk_mapped, w_gauge, white_scale):
-        out = real_m(setup, white_factor, walk_mapped, w_gauge, white_scale=white_scale)
+    def spy_mapped(setup, white_factor, rest_t, w_gauge, white_scale):
+        out = real_m(setup, white_factor, rest_t, w_gauge, white_scale=white_scale)
         seen["scale_gauge"] += [white_scale] * w_gauge.shape[1]
-        seen["mapped"].append((out - walk_mapped).flatten(0, 1).numpy())
+        # [B, P, k], steps last: the errors of every step as rows [B·k, P].
+        seen["mapped"].append((out - rest_t).transpose(1, 2).flatten(0, 1).numpy())
         seen["w"].append(w_gauge.flatten(0, 1).numpy())
         if not seen["map"]:  # the map that defines the law: DP's own, built afresh
             seen["map"].append(Processing(setup, 1.0).gauge_map().numpy())

@@ -86,11 +86,13 @@ def test_block_gen_equals_the_direct_formulas(statics):
         ref_delay, ref_gauge = _direct(st, su.geometry, t[:, i : i + 1], t[:, i])
         np.testing.assert_allclose(g.delay_m[:, i : i + 1], ref_delay, rtol=0, atol=1e-14)
         np.testing.assert_allclose(g.gauge_m[:, i], ref_gauge, rtol=0, atol=4e-15)
-    # The mapped form: the vibration of the lengths, (ℓ − ℓ_still), times the map, evaluated
-    # directly on the nanometre vibration (not as a difference of ~10 m lengths).
+    # The mapped form (table_t @ psi_t, steps last): the vibration of the lengths, (ℓ − ℓ_still),
+    # times the map, evaluated directly on the nanometre vibration (not as a difference of ~10 m
+    # lengths).
     gen_map = torch.Generator().manual_seed(1)
     gmap = torch.randn(st.gauge0_m.shape[0], 18, dtype=torch.float64, generator=gen_map)
-    mapped = gen(j0, k, gauge_map=gmap).gauge_m
+    table_t, psi_t = gen.mapped_operands(gmap)
+    mapped = (table_t @ psi_t[:, j0 : j0 + k]).transpose(1, 2)  # the surrogate's product
     w = 2.0 * math.pi * st.vib_freq_hz
     amp = st.vib_amplitude_m * st.vib_mean_factor
     disp = amp * torch.sin(t[..., None, None] * w + st.vib_phase_rad[:, None])  # [B, k, N, 3]
