@@ -180,44 +180,48 @@ def run_gridfit(
         that is not connected, ...), before anything is written.
     """
     from fullsim.mission.io import provenance
-    from fullsim.mission.lazy import prefetch_imports
+    from fullsim.mission.lazy import prefetched_imports
 
     t0 = time.perf_counter()
     check_out_dir(out_dir, "gridfit", force)
-    # The writers' libraries load on the other core while the solution is computed.
-    prefetch_imports(["matplotlib.figure", "matplotlib.backends.backend_agg", "astropy.table"])
     sched, cfg, seed, t_ref_s = _inputs(schedule_dir, synthetic_sigma_nm, delays_path, config,
                                         seed, baseline_length)  # fmt: skip
-    tiles_true = None
-    delays_meta = digest = None
-    if delays_path is not None:
-        delays, delays_meta = read_delays(Path(delays_path))
-        digest = schedule_digest(schedule_dir)
-        source = {"delays": str(delays_path)}
-    else:
-        delays, tiles_true = synthetic_delays(
-            sched["obs_true"], sched["catalog_true"], t_ref_s, synthetic_sigma_nm * 1e-9, seed
-        )
-        source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
-    g = cfg.gridfit
-    sol, cat_df, sc = fit_schedule(delays, sched, g, t_ref_s, progress=progress,
-                                   delays_meta=delays_meta, schedule_sha256=digest)  # fmt: skip
-    summary = {
-        **_solution_summary(sol),
-        "tolerance_uas": g.tolerance_uas,
-        "t_ref_s": t_ref_s,
-        **{k: v for k, v in sc.items()},
-        **source,
-    }
-    meta_out = provenance(cfg, seed, "gridfit", t_ref_s=t_ref_s, gauge=sol.gauge, **source)
-    tables = {
-        "catalog_estimated.parquet": cat_df,
-        "tiles_estimated.parquet": sol.tiles_frame(),
-    }
-    if tiles_true is not None:
-        tables.update({"delays_synthetic.parquet": delays, "tiles_true.parquet": tiles_true})
-    return _write_outputs(Path(out_dir), tables, meta_out, sol, sc, cfg, seed, t_ref_s, summary,
-                          t0)  # fmt: skip
+    # The writers' libraries load on the other core while the solution is computed; the
+    # thread is joined on every way out (an error's exit while it is inside matplotlib's
+    # extension modules aborted the process).
+    with prefetched_imports(
+        ["matplotlib.figure", "matplotlib.backends.backend_agg", "astropy.table"]
+    ):
+        tiles_true = None
+        delays_meta = digest = None
+        if delays_path is not None:
+            delays, delays_meta = read_delays(Path(delays_path))
+            digest = schedule_digest(schedule_dir)
+            source = {"delays": str(delays_path)}
+        else:
+            delays, tiles_true = synthetic_delays(
+                sched["obs_true"], sched["catalog_true"], t_ref_s, synthetic_sigma_nm * 1e-9, seed
+            )
+            source = {"synthetic_sigma_nm": float(synthetic_sigma_nm), "synthetic_seed": seed}
+        g = cfg.gridfit
+        sol, cat_df, sc = fit_schedule(delays, sched, g, t_ref_s, progress=progress,
+                                       delays_meta=delays_meta, schedule_sha256=digest)  # fmt: skip
+        summary = {
+            **_solution_summary(sol),
+            "tolerance_uas": g.tolerance_uas,
+            "t_ref_s": t_ref_s,
+            **{k: v for k, v in sc.items()},
+            **source,
+        }
+        meta_out = provenance(cfg, seed, "gridfit", t_ref_s=t_ref_s, gauge=sol.gauge, **source)
+        tables = {
+            "catalog_estimated.parquet": cat_df,
+            "tiles_estimated.parquet": sol.tiles_frame(),
+        }
+        if tiles_true is not None:
+            tables.update({"delays_synthetic.parquet": delays, "tiles_true.parquet": tiles_true})
+        return _write_outputs(Path(out_dir), tables, meta_out, sol, sc, cfg, seed, t_ref_s,
+                              summary, t0)  # fmt: skip
 
 
 def fit_schedule(

@@ -3,16 +3,18 @@
 In: a package's module name and ``{name: module}``.  Out: the package's ``__getattr__`` and
 ``__dir__`` (PEP 562), so that ``import fullsim`` stays cheap and the mission layer never pulls
 in torch until a simulator is asked for; and :func:`prefetch_imports`, which imports modules a
-command needs only at its end in a background thread while it computes.
+command needs only at its end in a background thread while it computes, and
+:func:`prefetched_imports`, the same as a context that joins the thread on every way out.
 """
 
 from __future__ import annotations
 
+import contextlib
 import importlib
 import threading
-from collections.abc import Callable, Iterable, Mapping
+from collections.abc import Callable, Iterable, Iterator, Mapping
 
-__all__ = ["lazy_exports", "prefetch_imports"]
+__all__ = ["lazy_exports", "prefetch_imports", "prefetched_imports"]
 
 
 def prefetch_imports(modules: Iterable[str]) -> threading.Thread:
@@ -36,6 +38,23 @@ def prefetch_imports(modules: Iterable[str]) -> threading.Thread:
     thread = threading.Thread(target=work, name="prefetch-imports", daemon=True)
     thread.start()
     return thread
+
+
+@contextlib.contextmanager
+def prefetched_imports(modules: Iterable[str]) -> Iterator[threading.Thread]:
+    """:func:`prefetch_imports` for the body of a ``with`` block, joined when it ends.
+
+    The join matters on the error paths: a process that exits (an input error raised inside
+    the block, say) while the thread is still inside an extension module's initialisation
+    can be aborted by that module's C++ runtime at interpreter shutdown ("terminate called
+    without an active exception", exit status −6) instead of exiting with its own status.
+    On the normal path the block's end needs the modules anyway, so the join costs nothing.
+    """
+    thread = prefetch_imports(modules)
+    try:
+        yield thread
+    finally:
+        thread.join()
 
 
 def lazy_exports(package: str, exports: Mapping[str, str]) -> tuple[Callable, Callable]:
