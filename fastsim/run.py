@@ -17,6 +17,7 @@ has converged when the integration starts.
 from __future__ import annotations
 
 import math
+from typing import NamedTuple
 
 import numpy as np
 import pandas as pd
@@ -105,7 +106,26 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, c
     return dreg, g.delay_m[..., 0] - g.delay_m[..., 3]
 
 
-def _mapped_gauges(gen, proc, j0: int, knots, first: int) -> Tensor:
+#: Knot intervals of a chunk up to which its walks ride in the mapped product (2n more columns);
+#: with more (τ ≥ 30 ms, a knot every step at τ ≥ 100 ms) they are interpolated elementwise.
+KNOTS_IN_PRODUCT_MAX = 8
+
+
+class _Knots(NamedTuple):
+    """The mapped gauge walks of a block at its knots (:func:`_block_walk`), steps last."""
+
+    start_t: Tensor  # [B, P, n_knots]: the knots (interval starts), mapped, m
+    step_t: Tensor  # [B, P, n_knots]: the differences to the next knot, m
+    q: np.ndarray  # [k]: each step's interval (on the host, for the slicing)
+    q_dev: Tensor  # [k]: the same on the device
+    w_dev: Tensor  # [k]: each step's weight in its interval, on the device
+
+    def chunk(self, sl: slice) -> _Knots:
+        """The steps ``sl`` of the block (the knots stay the block's)."""
+        return self._replace(q=self.q[sl], q_dev=self.q_dev[sl], w_dev=self.w_dev[sl])
+
+
+def _mapped_gauges(gen, proc, j0: int, knots: _Knots, first: int) -> Tensor:
     """``[B, P, k]``: the mapped gauges of the steps ``j0 …`` (the chunk's from ``first``)
     without their white errors, minus DP's linearisation offset, steps last.
 
@@ -114,26 +134,35 @@ def _mapped_gauges(gen, proc, j0: int, knots, first: int) -> Tensor:
     (:meth:`fullsim.gen.BlockGen.mapped_operands`), and the walk, whose value at a step is its
     interval's start knot plus w times the knots' difference (the mapped knots of
     :func:`_block_walk`; the offset of :meth:`fullsim.dp.Processing.mapped_offset` is taken
-    off the start knots, whose weights are exactly 1).
+    off the start knots, whose weights are exactly 1).  With more than
+    :data:`KNOTS_IN_PRODUCT_MAX` intervals in the chunk the walks are interpolated elementwise
+    instead and the vibration's product accumulated onto them (2n columns would cost more).
     """
-    start_t, step_t, q, w = knots
-    q, w = q[first:], w[first:]
-    lo, n, k = int(q[0]), int(q[-1]) - int(q[0]) + 1, len(q)
-    sel = np.zeros((2 * n, k))
-    cols = np.arange(k)
-    sel[q - lo, cols] = 1.0
-    sel[n + q - lo, cols] = w
-    dev = start_t.device
-    left = [start_t[..., lo : lo + n] - proc.mapped_offset()[..., None], step_t[..., lo : lo + n]]
-    right = [torch.as_tensor(sel, device=dev)]
+    kn = knots.chunk(slice(first, None))
+    lo, n, k = int(kn.q[0]), int(kn.q[-1]) - int(kn.q[0]) + 1, len(kn.q)
+    dev = kn.start_t.device
+    start = kn.start_t[..., lo : lo + n] - proc.mapped_offset()[..., None]  # [B, P, n]
+    step = kn.step_t[..., lo : lo + n]
+    q = kn.q_dev - lo
     ops = gen.mapped_operands(proc.gauge_map())
+    B = start.shape[0]
+    # One product per observation (bmm, baddbmm), so no row depends on the batch size; the
+    # selection is built on the device (no host copy, so no stream synchronisation on CUDA).
+    if n <= KNOTS_IN_PRODUCT_MAX:
+        cols = torch.arange(k, device=dev)
+        sel = torch.zeros(2 * n, k, dtype=start.dtype, device=dev)
+        sel[q, cols] = 1.0
+        sel[q + n, cols] = kn.w_dev
+        left, right = [start, step], [sel]
+        if ops is not None:
+            left.insert(0, ops[0])
+            right.insert(0, ops[1][:, j0 : j0 + k])
+        left_t = torch.cat(left, dim=2)  # [B, P, 2·3N + 2n]
+        return torch.bmm(left_t, torch.cat(right, dim=0).expand(B, -1, -1))
+    out = start.index_select(2, q) + kn.w_dev * step.index_select(2, q)
     if ops is not None:
-        table_t, psi_t = ops
-        left.insert(0, table_t)
-        right.insert(0, psi_t[:, j0 : j0 + k])
-    left_t = torch.cat(left, dim=2)  # [B, P, 2·3N + 2n]
-    # One product per observation (bmm), so no row depends on the batch size.
-    return torch.bmm(left_t, torch.cat(right, dim=0).expand(left_t.shape[0], -1, -1))
+        out = torch.baddbmm(out, ops[0], ops[1][:, j0 : j0 + k].expand(B, -1, -1))
+    return out
 
 
 def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk, gauge_map):
@@ -145,7 +174,7 @@ def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk
     -------
     lines : Tensor[B, k, 3]
         The delay-line channels, m.
-    knots : (Tensor[B, P, n_knots], Tensor[B, P, n_knots], ndarray[k], ndarray[k])
+    knots : _Knots
         The gauge channels mapped by ``gauge_map [38, P]`` at the block's knots (interval
         starts) and their differences to the next knot, steps last, with every step's interval
         q and weight w: a walk is linear between knots, so the knots are mapped (one product
@@ -165,8 +194,7 @@ def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk
     t_s = (steps + 0.5) * tau * 1e-3
     t_k = np.asarray(times)
     dev = knots.device
-    w_np = (t_s - t_k[q]) / (t_k[q + 1] - t_k[q])
-    w = torch.as_tensor(w_np, device=dev)[None, :, None]
+    w = torch.as_tensor((t_s - t_k[q]) / (t_k[q + 1] - t_k[q]), device=dev)[None, :, None]
     q_t = torch.as_tensor(q, device=dev)
     start, step = knots[:, :-1], knots[:, 1:] - knots[:, :-1]  # [B, n_knots, 41]
     ends = torch.cat([start[..., :N_GAUGE], step[..., :N_GAUGE]], dim=1)
@@ -176,7 +204,7 @@ def _block_walk(walk, j0: int, k: int, knot: int, n_steps: int, tau: int, z_walk
     first = None
     if j0 == 0:
         first = start[:, 0, :N_GAUGE] + w[:, 0] * step[:, 0, :N_GAUGE]
-    return lines, (mapped[..., :n_knots], mapped[..., n_knots:], q, w_np), first
+    return lines, _Knots(mapped[..., :n_knots], mapped[..., n_knots:], q, q_t, w[0, :, 0]), first
 
 
 def simulate_batch_fast(
@@ -265,8 +293,7 @@ def simulate_batch_fast(
         )
         for c0 in range(0, k, chunk):
             sl = slice(c0, min(c0 + chunk, k))
-            walk = (lines[:, sl], (*knots[:2], knots[2][sl], knots[3][sl]),
-                    first if j0 + c0 == 0 else None)  # fmt: skip
+            walk = (lines[:, sl], knots.chunk(sl), first if j0 + c0 == 0 else None)
             white = (white_factor, z_gauge0 if j0 + c0 == 0 else None)
             d, t = _chunk(su, gen, proc, j0 + c0, {n: v[:, sl] for n, v in z.items()}, walk,
                           white, sig_wl, scale, clos_max)  # fmt: skip

@@ -105,14 +105,15 @@ class GenOut(NamedTuple):
     delay_m : Tensor[B, n_sub, 4]
         True geometric delays (R_true B_true)·S at each sub-step midpoint for the science,
         guide A, guide B interferometers and (science baseline) the catalog direction, metres.
-    gauge_m : Tensor[B, 38]
-        Gauge lengths of the step-mean positions, metres.
+    gauge_m : Tensor[B, 38] or None
+        Gauge lengths of the step-mean positions, metres (None from
+        :class:`BlockGen` with ``gauges=False``).
     roll_rad : Tensor[B]
         True roll relative to the scheduled attitude, mean over the sub-steps, radians.
     """
 
     delay_m: Tensor
-    gauge_m: Tensor
+    gauge_m: Tensor | None
     roll_rad: Tensor
 
 

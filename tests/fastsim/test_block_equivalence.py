@@ -48,11 +48,13 @@ def test_blocks_equal_the_stepwise_loop(config_test_scale, schedule_test_scale, 
     pd.testing.assert_frame_equal(new[same], ref[same])
 
 
-def test_batch_size_does_not_change_a_bit(config_test_scale, schedule_test_scale):
+@pytest.mark.parametrize("tau_ms", [10, 100])
+def test_batch_size_does_not_change_a_bit(config_test_scale, schedule_test_scale, tau_ms):
     """Each observation's delays are the same bits alone or in a batch (resumes and any
-    --batch give identical files)."""
+    --batch give identical files); at 10 ms the walks ride in the mapped product, at 100 ms
+    they are interpolated elementwise (fastsim.run.KNOTS_IN_PRODUCT_MAX)."""
     cfg = config_test_scale.with_overrides(
-        fastsim={"step_ms": 10.0}, schedule={"integration_s": 3.0}
+        fastsim={"step_ms": float(tau_ms)}, schedule={"integration_s": 3.0}
     )
     rt, ra, gm = _rows(schedule_test_scale, np.arange(18))
     with torch.no_grad():
