@@ -159,7 +159,10 @@ def _mapped_gauges(gen, proc, j0: int, knots: _Knots, first: int) -> Tensor:
             right.insert(0, ops[1][:, j0 : j0 + k])
         left_t = torch.cat(left, dim=2)  # [B, P, 2·3N + 2n]
         return torch.bmm(left_t, torch.cat(right, dim=0).expand(B, -1, -1))
-    out = start.index_select(2, q) + kn.w_dev * step.index_select(2, q)
+    if n == k:  # a knot every step (τ ≥ 100 ms): the intervals are the steps, in order
+        out = start + kn.w_dev * step
+    else:
+        out = start.index_select(2, q) + kn.w_dev * step.index_select(2, q)
     if ops is not None:
         out = torch.baddbmm(out, ops[0], ops[1][:, j0 : j0 + k].expand(B, -1, -1))
     return out
