@@ -418,7 +418,7 @@ class Processing:
             The measured gauge lengths mapped by :meth:`gauge_map`, minus
             :meth:`mapped_offset` (those of x_ref), with the steps last (m): the map is linear,
             so the caller applies it to each part of the measurement (vibration, white errors,
-            walks) and sums them in one product.
+            walks) and sums them (the surrogate: :func:`fastsim.run._mapped_gauges`).
         guide_meas_m : Tensor[B, k, 2]
         roll_meas_rad : Tensor[B, k]
 

@@ -153,6 +153,5 @@ def test_a_still_structure_maps_the_walks_alone(chunk_parts):
     still = copy.copy(gen)
     still.vibrating = False
     got = _mapped_gauges(still, proc, 50, knots.chunk(slice(50, None)), 0)
-    offset = (proc.solver.lengths(proc.state.positions_m) - su.static.gauge0_m) @ gauge_map
-    ref = (walk_ref[:, 50:] @ gauge_map - offset[:, None]).transpose(1, 2)
+    ref = _reference(su, still, proc, walk_ref, gauge_map, 0, slice(50, None))
     np.testing.assert_allclose(got, ref, rtol=0, atol=ATOL_M)
