@@ -90,6 +90,12 @@ def test_sub_blocks_with_leading_zero_columns_match_the_dense_inverse_and_choles
     _assert_factor_and_inverse_match_dense(fac, N, off)
     b = np.sin(np.arange(len(N)))
     np.testing.assert_allclose(fac.solve(b), np.linalg.solve(N, b), rtol=1e-10)
+    # Several right-hand sides at once (the bordered solve's layout), C and Fortran order.
+    Bm = np.cos(np.outer(np.arange(len(N)), np.arange(1, 14)))
+    ref = np.linalg.solve(N, Bm)
+    for b_m in (Bm, np.asfortranarray(Bm)):
+        np.testing.assert_allclose(fac.solve(b_m), ref, rtol=0, atol=1e-10 * np.abs(ref).max())
+    assert fac.starts == [25, 290, 35]
 
 
 def test_not_positive_definite_names_the_row():
