@@ -26,6 +26,7 @@ from torch import Tensor
 
 from fastsim.law import WhiteLightLaw, load_law
 from fullsim.batch import BatchResult, delay_table, prepare_batch
+from fullsim.compiled import note_work
 from fullsim.dp import Processing, regularised_delay
 from fullsim.gen import BlockGen
 from fullsim.mission.config import Config
@@ -307,4 +308,5 @@ def simulate_batch_fast(
     good = torch.ones(B, integ, dtype=torch.bool, device=dev)
     zeros = torch.zeros(B, dtype=torch.int64, device=dev)
     out = delay_table(su, dreg, good, true_reg.mean(-1), zeros, zeros, clos_max)
+    note_work(B * n_steps)  # fullsim.compiled: long-lived processes compile the fused kernels
     return BatchResult(out, obs_ms=B * n_steps, extra={"tau_ms": tau})

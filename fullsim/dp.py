@@ -25,6 +25,7 @@ from typing import TYPE_CHECKING
 import torch
 from torch import Tensor
 
+from fullsim.compiled import fused, fused_enabled
 from fullsim.structure import AttitudeSolver, StructureSolver, baselines, expected_delay
 
 if TYPE_CHECKING:  # annotations only: fullsim.batch imports this module
@@ -182,6 +183,11 @@ def _cos_sin(xs: tuple) -> tuple[tuple, tuple]:
     # One host synchronisation for all of them (a device tensor's float() waits for it).
     if float(torch.stack([x.abs().max() for x in xs]).max()) >= _SERIES_MAX_RAD:
         return tuple(torch.cos(x) for x in xs), tuple(torch.sin(x) for x in xs)
+    return _cos_sin_series(xs)
+
+
+def _cos_sin_series(xs: tuple) -> tuple[tuple, tuple]:
+    """The series of :func:`_cos_sin` (exact to rounding below :data:`_SERIES_MAX_RAD`)."""
     cos, sin = [], []
     for x in xs:
         x2 = x * x
@@ -219,6 +225,81 @@ def _bilinear(s: tuple, cos: tuple, sin: tuple, b: tuple) -> Tensor:
     uy, uz = ca * sy + sa * sz, ca * sz - sa * sy  # R_xᵀ s
     vx, vy = cc * bx - sc * by, sc * bx + cc * by  # R_z b
     return sx * (cb * vx + sb * bz) + uy * vy + uz * (cb * bz - sb * vx)
+
+
+def _attitude_block(cos_sin, base_ref, moves, s_cat_body, guide_meas_m, roll_meas_rad, angles,
+                    gain_guide, gain_roll, n_iter: int):  # fmt: skip
+    """The attitude iterations and the expected delay of :meth:`Processing.step_block`.
+
+    Parameters
+    ----------
+    cos_sin : callable
+        :func:`_cos_sin`, or :func:`_cos_sin_series` where the caller checks the angles.
+    base_ref : Tensor[B, 3, 3]
+        Baselines of the linearisation point (baseline i, component c), m.
+    moves : Tensor[B, 3, 3, k]
+        The structure solution's moves of the baselines at every step (i, c), m.
+    s_cat_body : Tensor[B, 3, 3]
+        Catalog directions of the three stars in the body frame.
+    guide_meas_m : Tensor[B, k, 2]
+    roll_meas_rad : Tensor[B, k]
+    angles : Tensor[B, 3]
+        The attitude at the start of the block, rad.
+    gain_guide : Tensor[B, 3, 2]
+    gain_roll : Tensor[B, 3]
+        The frozen attitude gain.
+    n_iter : int
+
+    Returns
+    -------
+    d_expected_m : Tensor[B, k]
+    angles : Tensor[B, 3]
+        The attitude at the block's last step.
+    """
+    # Component by component with the steps last (torch vectorises its loops along the
+    # last axis; a last axis of 2 or 3 runs them 5-8x slower): baselines [B, xyz, i, k],
+    # directions [B, i, 1], angles [B, 1, k].
+    base = base_ref.transpose(1, 2)[..., None] + moves.transpose(1, 2)  # [B, c, i, k]
+    s_cat = s_cat_body[..., None]  # [B, 3, 3, 1]
+    s_c = tuple(s_cat[:, :, c] for c in range(3))
+    guide = guide_meas_m.transpose(1, 2)  # [B, G, k]
+    roll = roll_meas_rad[:, None]  # [B, 1, k]
+    a = tuple(angles[:, c, None, None] for c in range(3))  # [B, 1, 1] at the start
+    k_guide, k_roll = gain_guide[..., None, None], gain_roll[..., None, None]
+    for _ in range(n_iter):
+        cos, sin = cos_sin(a)
+        pred = _bilinear(
+            tuple(v[:, 1:] for v in s_c), cos, sin, tuple(base[:, c, 1:] for c in range(3))
+        )  # [B, G, k]
+        res = guide - pred
+        nxt = []
+        for c in range(3):
+            step = k_roll[:, c] * (roll - a[0])
+            for g in range(res.shape[1]):
+                step = step + k_guide[:, c, g] * res[:, g : g + 1]
+            nxt.append(a[c] + step)
+        a = tuple(nxt)
+    angles_end = torch.stack([v[:, 0, -1] for v in a], dim=-1)
+    cos, sin = cos_sin(a)
+    d_exp = _bilinear(
+        tuple(v[:, :1] for v in s_c), cos, sin, tuple(base[:, c, :1] for c in range(3))
+    )[:, 0]
+    return d_exp, angles_end
+
+
+@fused
+def _attitude_block_series(*args):
+    """:func:`_attitude_block` by the series only, and the largest |angle| the series met
+    (a 0-d tensor; the result is :func:`_attitude_block`'s if it is below the series' bound):
+    pure elementwise arithmetic, so :func:`fullsim.compiled.fused` compiles it."""
+    seen = []
+
+    def cos_sin(xs):
+        seen.extend(x.abs().amax() for x in xs)  # max is exact in any order
+        return _cos_sin_series(xs)
+
+    d_exp, angles = _attitude_block(cos_sin, *args)
+    return d_exp, angles, torch.stack(seen).amax()
 
 
 def _canonical_basis(projector: Tensor, rank: int) -> Tensor:
@@ -438,33 +519,16 @@ class Processing:
         n_resid = proj.shape[-1] - 10
         post = out[:, :n_resid]
         closure = torch.sqrt(torch.sum(post * post, dim=1) / proj.shape[0])
-        # Component by component with the steps last (torch vectorises its loops along the
-        # last axis; a last axis of 2 or 3 runs them 5-8x slower): baselines [B, xyz, i, k],
-        # directions [B, i, 1], angles [B, 1, k].
         moves = out[:, n_resid : n_resid + 9].unflatten(1, (3, 3))  # [B, i, c, k]
-        base = base_ref.transpose(1, 2)[..., None] + moves.transpose(1, 2)  # [B, c, i, k]
-        s_cat = self.setup.s_cat_body[..., None]  # [B, 3, 3, 1]
-        s_c = tuple(s_cat[:, :, c] for c in range(3))
-        guide = guide_meas_m.transpose(1, 2)  # [B, G, k]
-        roll = roll_meas_rad[:, None]  # [B, 1, k]
-        a = tuple(self.angles[:, c, None, None] for c in range(3))  # [B, 1, 1] at the start
-        k_guide, k_roll = self.gain.guide[..., None, None], self.gain.roll[..., None, None]
-        for _ in range(n_iter):
-            cos, sin = _cos_sin(a)
-            pred = _bilinear(
-                tuple(v[:, 1:] for v in s_c), cos, sin, tuple(base[:, c, 1:] for c in range(3))
-            )  # [B, G, k]
-            res = guide - pred
-            nxt = []
-            for c in range(3):
-                step = k_roll[:, c] * (roll - a[0])
-                for g in range(res.shape[1]):
-                    step = step + k_guide[:, c, g] * res[:, g : g + 1]
-                nxt.append(a[c] + step)
-            a = tuple(nxt)
-        self.angles = torch.stack([v[:, 0, -1] for v in a], dim=-1)
-        cos, sin = _cos_sin(a)
-        d_exp = _bilinear(
-            tuple(v[:, :1] for v in s_c), cos, sin, tuple(base[:, c, :1] for c in range(3))
-        )[:, 0]
+        args = (base_ref, moves, self.setup.s_cat_body, guide_meas_m, roll_meas_rad,
+                self.angles, self.gain.guide, self.gain.roll, n_iter)  # fmt: skip
+        if fused_enabled(base_ref):
+            # The series path fused (fullsim.compiled: the same bits); it holds only if every
+            # angle it met was below the series' bound, as _cos_sin would have checked.
+            d_exp, angles, a_max = _attitude_block_series(*args)
+            if float(a_max) >= _SERIES_MAX_RAD:
+                d_exp, angles = _attitude_block(_cos_sin, *args)
+        else:
+            d_exp, angles = _attitude_block(_cos_sin, *args)
+        self.angles = angles
         return d_exp, closure

@@ -19,6 +19,7 @@ from typing import NamedTuple
 import torch
 from torch import Tensor
 
+from fullsim.compiled import fused, fused_enabled
 from fullsim.mission.spacecraft import (
     SIM_CLASSIC,
     Geometry,
@@ -383,14 +384,28 @@ class BlockGen:
             if gauges:
                 lengths = st.gauge0_m.expand(B, k, -1)
         else:
-            vib = (
-                self.end_s * self.end_cos_psi[..., j0 : j0 + k]
-                + self.end_c * self.end_sin_psi[..., j0 : j0 + k]
-            )  # [B, 6, 3, k]
-            base = self.base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, k]
+            args = (self.end_s, self.end_c, self.end_cos_psi[..., j0 : j0 + k],
+                    self.end_sin_psi[..., j0 : j0 + k], self.base0, *self.v, *ang,
+                    self.star_baseline)  # fmt: skip
+            # Elementwise only, so fused kernels give the same bits (fullsim.compiled).
+            truth = _vibrating_truth_fused if fused_enabled(t) else _vibrating_truth
             if gauges:
                 lengths = self._gauges(j0, k)
+            return GenOut(truth(*args), lengths, ang[0])
         return GenOut(_truth_delays(self.v, ang, base, self.star_baseline), lengths, ang[0])
+
+
+def _vibrating_truth(end_s, end_c, end_cos, end_sin, base0, vx, vy, vz, ax, ay, az, star_baseline):
+    """True delays ``[B, k, 4]`` of :class:`BlockGen` with a vibrating structure: the
+    baselines' end points ``end_s ⊙ cos ψ + end_c ⊙ sin ψ`` (``[B, 6, 3, 1]`` by ``[6, 3, k]``),
+    the baselines ``base0 [B, 3, 3]`` plus their ends' difference, and :func:`_truth_delays`
+    of the directions ``v*`` (``[B, 4, 1]``) and rocking angles ``a*`` (``[B, k]``)."""
+    vib = end_s * end_cos + end_c * end_sin  # [B, 6, 3, k]
+    base = base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, k]
+    return _truth_delays((vx, vy, vz), (ax, ay, az), base, star_baseline)
+
+
+_vibrating_truth_fused = fused(_vibrating_truth)
 
 
 def _direction_components(static: GenStatic) -> tuple[Tensor, Tensor, Tensor]:

@@ -18,10 +18,14 @@ from tests.helpers import CONFIGS, ROOT, TESTS_DIR, VENV_BIN  # noqa: F401
 
 
 def pytest_configure(config):
-    """One torch thread: the kernels are batched, and two cores are shared with BLAS."""
+    """One torch thread: the kernels are batched, and two cores are shared with BLAS.  No
+    compiled kernels unless a test asks (tests/fastsim/test_compiled.py): they give the same
+    bits, and the suite's process would otherwise compile once its work passes the default's
+    threshold (fullsim.compiled), at a cost of tens of seconds in whichever test that is."""
     import torch
 
     torch.set_num_threads(1)
+    os.environ.setdefault("SIMSIM_COMPILE", "0")
 
 
 def pytest_collection_modifyitems(config, items):

@@ -1,0 +1,121 @@
+"""Fused CPU kernels for the surrogate's elementwise chains (torch.compile, same bits as eager).
+
+In: a pure tensor function (elementwise arithmetic only: additions, multiplications,
+divisions, square roots, no reductions and no transcendental functions).  Out: the same
+function, run either as written (eager torch, one kernel per operation) or compiled by
+torch's inductor into one fused C++ loop per chain.
+
+Why it keeps the bits.  Inductor compiles its C++ with ``-ffp-contract=off`` and without
+``-funsafe-math-optimizations`` (torch's defaults), so every operation rounds as the eager
+kernel rounds it, in the same order: no fused multiply-adds and no reassociation.  Reductions
+(a vectorised sum adds in another order) and transcendental functions (eager and compiled
+code may take different vector and scalar paths) are left outside the compiled functions; the
+tests compare the compiled and the eager result bit for bit, on several batch sizes and shapes
+(``tests/fastsim/test_compiled.py``), and the model hashes hold the simulators' delays.
+
+When.  Compiling costs ~15 s once per process even with inductor's on-disk cache warm
+(~40 s cold; symbolic shapes, so one compilation serves every batch size and chunk length),
+and the fused surrogate runs ~1.2× faster at τ = 10 ms: it pays only in long-lived processes.
+So by default (``SIMSIM_COMPILE`` unset) a process compiles, for its batches of at least
+:data:`COMPILE_MIN_BATCH` observations, once it has simulated :data:`COMPILE_AFTER_OBS_STEPS`
+observation-steps (about a minute of eager work: the runner's workers in a campaign compile
+early in it, a short study never does).  ``SIMSIM_COMPILE=0`` turns
+compilation off, ``SIMSIM_COMPILE=1`` compiles from the first call (the tests).  If compilation
+fails (no C++ compiler, say), the process falls back to eager once, with a log message, and
+the results are the same.  On CUDA the eager kernels run (Triton's code would not round as
+they do).
+"""
+
+from __future__ import annotations
+
+import functools
+import logging
+import os
+import warnings
+from collections.abc import Callable
+
+import torch
+
+__all__ = [
+    "COMPILE_AFTER_OBS_STEPS",
+    "COMPILE_MIN_BATCH",
+    "compile_mode",
+    "fused",
+    "fused_enabled",
+    "note_work",
+]
+
+log = logging.getLogger(__name__)
+
+#: Smallest batch whose calls are compiled by default (``SIMSIM_COMPILE`` unset).
+COMPILE_MIN_BATCH = 128
+
+#: Observation-steps a process simulates before it compiles by default: 20 nominal surrogate
+#: tasks (512 observations × 3005 steps at τ = 10 ms), about a minute of eager work.
+COMPILE_AFTER_OBS_STEPS = 30_000_000
+
+_failed = False
+_work_obs_steps = 0
+
+
+def note_work(obs_steps: int) -> None:
+    """Count ``obs_steps`` observation-steps simulated by this process (the default's clock)."""
+    global _work_obs_steps
+    _work_obs_steps += int(obs_steps)
+
+
+def compile_mode() -> str:
+    """``"auto"`` (default), ``"off"`` or ``"on"``, from ``SIMSIM_COMPILE`` (unset, 0 or 1)."""
+    v = os.environ.get("SIMSIM_COMPILE", "").strip()
+    if v in ("", "auto"):
+        return "auto"
+    if v == "0":
+        return "off"
+    if v == "1":
+        return "on"
+    raise ValueError(f"SIMSIM_COMPILE = {v!r}: allowed values are 0, 1 or auto (or unset)")
+
+
+def fused_enabled(x: torch.Tensor) -> bool:
+    """Whether a call on the batch tensor ``x`` (first dimension the batch) runs compiled."""
+    mode = compile_mode()
+    if _failed or mode == "off" or x.device.type != "cpu":
+        return False
+    if mode == "on":
+        return True
+    return x.shape[0] >= COMPILE_MIN_BATCH and _work_obs_steps >= COMPILE_AFTER_OBS_STEPS
+
+
+def fused(fn: Callable) -> Callable:
+    """``fn`` compiled on its first call (the same bits as ``fn``: module docstring).
+
+    Callers choose between it and ``fn`` by :func:`fused_enabled`.  If compiling or running the
+    compiled code fails, ``fn`` runs instead, in this call and every later one.
+    """
+    compiled = None
+
+    @functools.wraps(fn)
+    def call(*args):
+        nonlocal compiled
+        global _failed
+        if _failed:
+            return fn(*args)
+        if compiled is None:
+            import torch._inductor.config as inductor_config
+
+            # Compile in this process: the runner's workers may not start subprocesses.
+            inductor_config.compile_threads = 1
+            compiled = torch.compile(fn, dynamic=True, fullgraph=True)
+        try:
+            with warnings.catch_warnings():
+                # torch's compiler stack imports deprecated parts of torch (torch.jit's
+                # script_method, say): its warnings, not this code's.
+                warnings.simplefilter("ignore", DeprecationWarning)
+                warnings.simplefilter("ignore", FutureWarning)
+                return compiled(*args)
+        except Exception as exc:  # no compiler, an unsupported platform: eager from now on
+            _failed = True
+            log.warning("simsim: torch.compile failed (%s); eager kernels from now on", exc)
+            return fn(*args)
+
+    return call
