@@ -41,6 +41,11 @@ own process and in every runner worker (``studies.allocator.tune_allocator``: a 
 pad, so the simulators' freed temporaries are not page-faulted in again), so the figures are
 those of a run; ``--allocator plain`` leaves it alone.  An older commit's package without
 ``tune_allocator`` runs plain, as its users ran it; the results record which.
+
+Fused kernels.  ``--compile on`` runs the surrogate with its fused CPU kernels
+(``fullsim.compiled``, the same bits as eager), compiled by one untimed call on the whole batch
+first, as a campaign worker runs after its first minute; ``off`` (the default) times the eager
+kernels, as a short process runs them.  The full simulator has no fused kernels.
 """
 
 from __future__ import annotations
@@ -148,6 +153,8 @@ def _bench_fast(args, cfg, sched, prim, dev, results, best_b, n_obs_nominal) -> 
         )
         rt, ra, gm = _rows(sched, args.fast_batch)
         simulate_batch_fast(fcfg, 1, rt.iloc[:2], ra.iloc[:2], gm[:2], device=dev)
+        if args.compile == "on":  # compile (or load) the fused kernels for this batch's shapes
+            simulate_batch_fast(fcfg, 1, rt, ra, gm, device=dev)
         dt, res = _time(
             lambda rt=rt, ra=ra, gm=gm, c=fcfg: simulate_batch_fast(c, 1, rt, ra, gm, device=dev),
             args.repeat,
@@ -227,7 +234,15 @@ def main() -> None:
         help="tuned: glibc's allocator as simsim's processes and workers set it "
         "(studies.allocator.tune_allocator), where the package has it; plain: untouched",
     )
+    ap.add_argument(
+        "--compile",
+        choices=("off", "on"),
+        default="off",
+        help="surrogate kernels: off = eager (a short process), on = fused (fullsim.compiled; a "
+        "long-lived worker), compiled by one untimed call first",
+    )
     args = ap.parse_args()
+    os.environ["SIMSIM_COMPILE"] = "1" if args.compile == "on" else "0"
     if args.repeat < 1:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
     dev = args.device
@@ -255,6 +270,7 @@ def main() -> None:
         "repeat": args.repeat,
         "device": dev,
         "allocator": allocator,
+        "compile": args.compile,
         "primitives_ns": primitive_costs(dev),
         "full": {},
         "fast": {},

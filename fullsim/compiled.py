@@ -86,11 +86,22 @@ def fused_enabled(x: torch.Tensor) -> bool:
     return x.shape[0] >= COMPILE_MIN_BATCH and _work_obs_steps >= COMPILE_AFTER_OBS_STEPS
 
 
+def _same_bits(a, b) -> bool:
+    """Whether two tensors, or tuples of them, are equal element for element (NaNs alike)."""
+    if isinstance(a, torch.Tensor):
+        return a.shape == b.shape and bool(torch.equal(a, b) or (
+            torch.isnan(a).equal(torch.isnan(b)) and torch.equal(a.nan_to_num(), b.nan_to_num())
+        ))  # fmt: skip
+    return len(a) == len(b) and all(_same_bits(x, y) for x, y in zip(a, b, strict=True))
+
+
 def fused(fn: Callable) -> Callable:
     """``fn`` compiled on its first call (the same bits as ``fn``: module docstring).
 
-    Callers choose between it and ``fn`` by :func:`fused_enabled`.  If compiling or running the
-    compiled code fails, ``fn`` runs instead, in this call and every later one.
+    Callers choose between it and ``fn`` by :func:`fused_enabled`.  The first call also runs
+    ``fn`` and compares the two bit for bit.  If compiling or running the compiled code fails,
+    or the bits differ, ``fn`` runs instead, in this call and every later one (a log message
+    says why).
     """
     compiled = None
 
@@ -100,7 +111,8 @@ def fused(fn: Callable) -> Callable:
         global _failed
         if _failed:
             return fn(*args)
-        if compiled is None:
+        first = compiled is None
+        if first:
             import torch._inductor.config as inductor_config
 
             # Compile in this process: the runner's workers may not start subprocesses.
@@ -112,10 +124,23 @@ def fused(fn: Callable) -> Callable:
                 # script_method, say): its warnings, not this code's.
                 warnings.simplefilter("ignore", DeprecationWarning)
                 warnings.simplefilter("ignore", FutureWarning)
-                return compiled(*args)
+                out = compiled(*args)
         except Exception as exc:  # no compiler, an unsupported platform: eager from now on
             _failed = True
             log.warning("simsim: torch.compile failed (%s); eager kernels from now on", exc)
             return fn(*args)
+        if first:
+            # The first call is checked against eager bit for bit: a torch whose compiler
+            # contracts or reassociates (another version, another platform) is caught here.
+            ref = fn(*args)
+            if not _same_bits(out, ref):
+                _failed = True
+                log.warning(
+                    "simsim: %s compiled does not give the eager bits with torch %s; eager "
+                    "kernels from now on", getattr(fn, "__name__", "a function"),
+                    torch.__version__,
+                )  # fmt: skip
+                return ref
+        return out
 
     return call

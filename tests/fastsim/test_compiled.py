@@ -120,3 +120,19 @@ def test_a_failed_compilation_falls_back_to_eager(monkeypatch, caplog):
         assert torch.equal(f(x), 2.0 * x + 1.0)
     assert "no C++ compiler" in caplog.text
     assert compiled._failed and not compiled.fused_enabled(torch.zeros(1000))
+
+
+def test_a_compilation_that_changes_a_bit_is_not_used(monkeypatch, caplog):
+    """A compiler that rounds differently (one ulp here) is caught by the first call's check."""
+    monkeypatch.setattr(compiled, "_failed", False)
+
+    def off_by_an_ulp(fn, **kwargs):
+        return lambda x: torch.nextafter(fn(x), torch.tensor(np.inf, dtype=torch.float64))
+
+    monkeypatch.setattr(compiled.torch, "compile", off_by_an_ulp)
+    f = compiled.fused(lambda x: 2.0 * x + 1.0)
+    x = torch.arange(5, dtype=torch.float64)
+    with caplog.at_level("WARNING", logger="fullsim.compiled"):
+        assert torch.equal(f(x), 2.0 * x + 1.0)
+    assert "does not give the eager bits" in caplog.text
+    assert compiled._failed and torch.equal(f(x + 1.0), 2.0 * (x + 1.0) + 1.0)
