@@ -207,7 +207,8 @@ def _set_allocator(mode: str) -> str:
     return "tuned" if tune_allocator() else "plain (not glibc)"
 
 
-def main() -> None:
+def _parse_args() -> argparse.Namespace:
+    """The command line (module docstring)."""
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="shorter spans (a smoke run)")
     ap.add_argument("--span-s", type=float, default=None, help="integration per observation, s")
@@ -242,9 +243,14 @@ def main() -> None:
         "long-lived worker), compiled by one untimed call first",
     )
     args = ap.parse_args()
-    os.environ["SIMSIM_COMPILE"] = "1" if args.compile == "on" else "0"
     if args.repeat < 1:
         ap.error(f"--repeat must be at least 1, got {args.repeat}")
+    return args
+
+
+def main() -> None:
+    args = _parse_args()
+    os.environ["SIMSIM_COMPILE"] = "1" if args.compile == "on" else "0"
     dev = args.device
     torch.set_num_threads(1)
     allocator = _set_allocator(args.allocator)
