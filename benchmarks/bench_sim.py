@@ -42,10 +42,11 @@ pad, so the simulators' freed temporaries are not page-faulted in again), so the
 those of a run; ``--allocator plain`` leaves it alone.  An older commit's package without
 ``tune_allocator`` runs plain, as its users ran it; the results record which.
 
-Fused kernels.  ``--compile on`` runs the surrogate with its fused CPU kernels
+Fused kernels.  ``--compile on`` runs both simulators with their fused CPU kernels
 (``fullsim.compiled``, the same bits as eager), compiled by one untimed call on the whole batch
-first, as a campaign worker runs after its first minute; ``off`` (the default) times the eager
-kernels, as a short process runs them.  The full simulator has no fused kernels.
+first, as a process runs them after its first minute of simulation (a campaign's workers, a
+full-simulator batch of nominal length); ``off`` (the default) times the eager kernels, as a
+short process runs them.
 """
 
 from __future__ import annotations
@@ -239,8 +240,8 @@ def _parse_args() -> argparse.Namespace:
         "--compile",
         choices=("off", "on"),
         default="off",
-        help="surrogate kernels: off = eager (a short process), on = fused (fullsim.compiled; a "
-        "long-lived worker), compiled by one untimed call first",
+        help="kernels: off = eager (a short process), on = fused (fullsim.compiled; a long-lived "
+        "one), compiled by one untimed call on each batch first",
     )
     args = ap.parse_args()
     if args.repeat < 1:
@@ -287,6 +288,8 @@ def main() -> None:
     for b in batches:
         rt, ra, gm = _rows(sched, b)
         simulate_batch(cfg, 1, rt.iloc[:1], ra.iloc[:1], gm[:1], device=dev)  # warm-up
+        if args.compile == "on":  # compile (or load) the fused kernels for this batch's shapes
+            simulate_batch(cfg, 1, rt, ra, gm, device=dev)
         dt, res = _time(
             lambda rt=rt, ra=ra, gm=gm: simulate_batch(cfg, 1, rt, ra, gm, device=dev), args.repeat
         )

@@ -17,6 +17,7 @@ has converged when the integration starts.
 from __future__ import annotations
 
 import math
+import time
 from typing import NamedTuple
 
 import numpy as np
@@ -240,6 +241,7 @@ def simulate_batch_fast(
     BatchResult
         ``obs_ms`` counts observation-steps (of τ) here.
     """
+    t_start = time.perf_counter()
     if law is None:
         law = load_law(cfg.fastsim.calibration_file or None)[0]
     tau, lead, integ = fast_steps(cfg)
@@ -308,5 +310,5 @@ def simulate_batch_fast(
     good = torch.ones(B, integ, dtype=torch.bool, device=dev)
     zeros = torch.zeros(B, dtype=torch.int64, device=dev)
     out = delay_table(su, dreg, good, true_reg.mean(-1), zeros, zeros, clos_max)
-    note_work(B * n_steps)  # fullsim.compiled: long-lived processes compile the fused kernels
+    note_work(time.perf_counter() - t_start)  # fullsim.compiled: long-lived processes fuse
     return BatchResult(out, obs_ms=B * n_steps, extra={"tau_ms": tau})

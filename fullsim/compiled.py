@@ -1,4 +1,4 @@
-"""Fused CPU kernels for the surrogate's elementwise chains (torch.compile, same bits as eager).
+"""Fused CPU kernels for the simulators' elementwise chains (torch.compile, same bits as eager).
 
 In: a pure tensor function (elementwise arithmetic only: additions, multiplications,
 divisions, square roots, no reductions and no transcendental functions).  Out: the same
@@ -17,9 +17,10 @@ When.  Compiling costs ~15 s once per process even with inductor's on-disk cache
 (~40 s cold; symbolic shapes, so one compilation serves every batch size and chunk length),
 and the fused surrogate runs ~1.2× faster at τ = 10 ms: it pays only in long-lived processes.
 So by default (``SIMSIM_COMPILE`` unset) a process compiles, for its batches of at least
-:data:`COMPILE_MIN_BATCH` observations, once it has simulated :data:`COMPILE_AFTER_OBS_STEPS`
-observation-steps (about a minute of eager work: the runner's workers in a campaign compile
-early in it, a short study never does).  ``SIMSIM_COMPILE=0`` turns
+:data:`COMPILE_MIN_BATCH` observations, once it has spent :data:`COMPILE_AFTER_S` seconds in
+the simulators (the surrogate counts whole batches, the full simulator every 100 ms block):
+the runner's workers compile early in a campaign, a full-simulator batch after its first
+minute, a short study never.  ``SIMSIM_COMPILE=0`` turns
 compilation off, ``SIMSIM_COMPILE=1`` compiles from the first call (the tests).  If compilation
 fails (no C++ compiler, say), the process falls back to eager once, with a log message, and
 the results are the same.  On CUDA the eager kernels run (Triton's code would not round as
@@ -37,7 +38,7 @@ from collections.abc import Callable
 import torch
 
 __all__ = [
-    "COMPILE_AFTER_OBS_STEPS",
+    "COMPILE_AFTER_S",
     "COMPILE_MIN_BATCH",
     "compile_mode",
     "fused",
@@ -50,18 +51,19 @@ log = logging.getLogger(__name__)
 #: Smallest batch whose calls are compiled by default (``SIMSIM_COMPILE`` unset).
 COMPILE_MIN_BATCH = 128
 
-#: Observation-steps a process simulates before it compiles by default: 20 nominal surrogate
-#: tasks (512 observations × 3005 steps at τ = 10 ms), about a minute of eager work.
-COMPILE_AFTER_OBS_STEPS = 30_000_000
+#: Seconds a process spends in the simulators before it compiles by default: the compilation
+#: (~15 s, ~40 s with a cold cache) then costs a fraction of the work still to come in any
+#: process that is going to run much longer, and a short one never pays it.
+COMPILE_AFTER_S = 60.0
 
 _failed = False
-_work_obs_steps = 0
+_work_s = 0.0
 
 
-def note_work(obs_steps: int) -> None:
-    """Count ``obs_steps`` observation-steps simulated by this process (the default's clock)."""
-    global _work_obs_steps
-    _work_obs_steps += int(obs_steps)
+def note_work(seconds: float) -> None:
+    """Count ``seconds`` of simulator work done by this process (the default's clock)."""
+    global _work_s
+    _work_s += float(seconds)
 
 
 def compile_mode() -> str:
@@ -83,7 +85,7 @@ def fused_enabled(x: torch.Tensor) -> bool:
         return False
     if mode == "on":
         return True
-    return x.shape[0] >= COMPILE_MIN_BATCH and _work_obs_steps >= COMPILE_AFTER_OBS_STEPS
+    return x.shape[0] >= COMPILE_MIN_BATCH and _work_s >= COMPILE_AFTER_S
 
 
 def _same_bits(a, b) -> bool:

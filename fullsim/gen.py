@@ -261,15 +261,18 @@ class StepGen:
         B = t.shape[0]
         if self.vibrating:
             psi = (offs[:, None, None] * self.w_ends).permute(1, 2, 0)  # [6, 3, S]
-            vib = self.end_s * torch.cos(psi) + self.end_c * torch.sin(psi)  # [B, 6, 3, S]
-            base = ph.base0[..., None] + (vib[:, 1::2] - vib[:, 0::2])  # [B, 3, 3, S]
+            # The end points [B, 6, 3, S], the baselines and the rotated dots: elementwise only,
+            # so fused kernels give the same bits (fullsim.compiled).
+            truth = _vibrating_truth_fused if fused_enabled(t) else _vibrating_truth
+            delay = truth(self.end_s, self.end_c, torch.cos(psi), torch.sin(psi), ph.base0,
+                          *self.v, *ang, self.star_baseline)  # fmt: skip
             psi_c = ((step + 0.5) * st.step_s) * self.w_flat  # [3N], at the step centre
             disp = ph.gauge_s * torch.cos(psi_c) + ph.gauge_c * torch.sin(psi_c)  # [B, 3N]
             gauges = torch.addmm(st.gauge0_m, disp, st.gauge_jac_t)
         else:
             base = ph.base0[..., None].expand(B, -1, -1, st.n_sub)
             gauges = st.gauge0_m.expand(B, -1)
-        delay = _truth_delays(self.v, ang, base, self.star_baseline)
+            delay = _truth_delays(self.v, ang, base, self.star_baseline)
         # The roll's mean over the sub-steps from the [B, S, 3] layout it always had: torch's
         # mean sums a strided and a contiguous row in different orders for some S (1 ulp).
         roll = torch.stack(ang, dim=-1)[..., 0].mean(dim=1)

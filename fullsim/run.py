@@ -21,6 +21,7 @@ science fringe and :func:`_readouts` closes the science readouts that complete.
 from __future__ import annotations
 
 import functools
+import time
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -30,6 +31,7 @@ import torch
 from torch import Tensor
 
 from fullsim.batch import BatchResult, BatchSetup, delay_table, prepare_batch
+from fullsim.compiled import note_work
 from fullsim.dp import DelayLines, Predictor, Processing, regularised_delay
 from fullsim.fring import FitMatrices, estimate_fringes
 from fullsim.gen import StepGen
@@ -228,9 +230,11 @@ def simulate_batch(
         DelayLines(),
     )
     for m0 in range(0, loop.n_ms, WALK_KNOT_MS):
+        t_blk = time.perf_counter()
         blk = _draw_block(loop, m0)
         for i in range(blk.k_ms):
             _millisecond(loop, sci, blk, dp, m0 + i, i, obs)
+        note_work(time.perf_counter() - t_blk)  # fullsim.compiled: long runs fuse kernels
     taken = torch.arange(loop.R_max, device=su.device)[None, :] < loop.n_ro_t[:, None]
     true_mean = torch.where(taken, sci.true_reg, 0.0).sum(-1) / loop.n_ro_t.to(torch.float64)
     out = delay_table(

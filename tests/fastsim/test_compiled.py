@@ -18,6 +18,7 @@ import fullsim.compiled as compiled
 from fastsim.run import simulate_batch_fast
 from fullsim.dp import _attitude_block, _attitude_block_series, _cos_sin_series
 from fullsim.gen import _vibrating_truth, _vibrating_truth_fused
+from fullsim.run import simulate_batch
 from tests.fastsim.test_block_equivalence import _rows
 
 
@@ -92,12 +93,29 @@ def test_a_fused_surrogate_batch_gives_the_eager_bits(
     pd.testing.assert_frame_equal(out["1"], out["0"], check_exact=True)
 
 
+def test_a_fused_full_simulator_batch_gives_the_eager_bits(
+    config_test_scale, schedule_test_scale, monkeypatch
+):
+    """StepGen's truth, fused, in the 1 kHz loop (feed-forward included): the same delays."""
+    cfg = config_test_scale.with_overrides(schedule={"integration_s": 0.2})
+    rt, ra, gm = _rows(schedule_test_scale, np.r_[0:5, 4000:4003])
+    out = {}
+    for mode in ("0", "1"):
+        monkeypatch.setenv("SIMSIM_COMPILE", mode)
+        with torch.no_grad():
+            out[mode] = simulate_batch(cfg, 3, rt, ra, gm).delays
+    assert not compiled._failed
+    pd.testing.assert_frame_equal(out["1"], out["0"], check_exact=True)
+
+
 def test_the_default_waits_for_a_long_lived_process(monkeypatch):
     monkeypatch.delenv("SIMSIM_COMPILE", raising=False)
-    monkeypatch.setattr(compiled, "_work_obs_steps", 0)
+    monkeypatch.setattr(compiled, "_work_s", 0.0)
     big, small = torch.zeros(compiled.COMPILE_MIN_BATCH), torch.zeros(3)
     assert not compiled.fused_enabled(big)
-    compiled.note_work(compiled.COMPILE_AFTER_OBS_STEPS)
+    compiled.note_work(0.5 * compiled.COMPILE_AFTER_S)
+    assert not compiled.fused_enabled(big)
+    compiled.note_work(0.5 * compiled.COMPILE_AFTER_S)
     assert compiled.fused_enabled(big) and not compiled.fused_enabled(small)
     monkeypatch.setenv("SIMSIM_COMPILE", "0")
     assert not compiled.fused_enabled(big)
