@@ -90,7 +90,7 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, c
     first = 1 if proc.first else 0
     if first:
         gauge0 = gauge_metrology(
-            su, gen(j0, 1).gauge_m[:, 0], walk_first, z_gauge0, white_scale=scale
+            su, gen.gauges(j0, 1)[:, 0], walk_first, z_gauge0, white_scale=scale
         )
         d_exp[:, 0], closure = proc.step(gauge0, guides[:, 0], roll_meas[:, 0])
         torch.maximum(clos_max, closure, out=clos_max)

@@ -1,30 +1,35 @@
 """Fused CPU kernels for the simulators' elementwise chains (torch.compile, same bits as eager).
 
-In: a pure tensor function (elementwise arithmetic only: additions, multiplications,
-divisions, square roots, no reductions and no transcendental functions).  Out: the same
+In: a pure tensor function (elementwise arithmetic: additions, multiplications, divisions,
+square roots, comparisons, maxima; no sums and no transcendental functions).  Out: the same
 function, run either as written (eager torch, one kernel per operation) or compiled by
 torch's inductor into one fused C++ loop per chain.
 
 Why it keeps the bits.  Inductor compiles its C++ with ``-ffp-contract=off`` and without
 ``-funsafe-math-optimizations`` (torch's defaults), so every operation rounds as the eager
-kernel rounds it, in the same order: no fused multiply-adds and no reassociation.  Reductions
-(a vectorised sum adds in another order) and transcendental functions (eager and compiled
-code may take different vector and scalar paths) are left outside the compiled functions; the
-tests compare the compiled and the eager result bit for bit, on several batch sizes and shapes
+kernel rounds it, in the same order: no fused multiply-adds and no reassociation (it does pass
+``-fno-signed-zeros``, so the sign of a zero could differ; the check below counts it).  Sums (a
+vectorised sum adds in another order) and transcendental functions (eager and compiled code
+may take different vector and scalar paths) are left outside the compiled functions; a
+maximum is exact in any order.  Torch before :data:`MIN_TORCH` is not used (its inductor
+turned a division by a constant into a product with the reciprocal).  Every call with
+arguments of a new kind (shapes, strides) is checked against eager bit for bit, so a version
+compiled for new shapes, another torch or another platform that rounds otherwise falls back
+to eager; the tests compare them on several shapes and whole batches
 (``tests/fastsim/test_compiled.py``), and the model hashes hold the simulators' delays.
 
-When.  Compiling costs ~15 s once per process even with inductor's on-disk cache warm
-(~40 s cold; symbolic shapes, so one compilation serves every batch size and chunk length),
+When.  Compiling costs ~15–25 s once per process even with inductor's on-disk cache warm
+(~40 s cold; symbolic shapes, so a few versions serve every batch size and chunk length),
 and the fused surrogate runs ~1.2× faster at τ = 10 ms: it pays only in long-lived processes.
 So by default (``SIMSIM_COMPILE`` unset) a process compiles, for its batches of at least
 :data:`COMPILE_MIN_BATCH` observations, once it has spent :data:`COMPILE_AFTER_S` seconds in
 the simulators (the surrogate counts whole batches, the full simulator every 100 ms block):
 the runner's workers compile early in a campaign, a full-simulator batch after its first
-minute, a short study never.  ``SIMSIM_COMPILE=0`` turns
-compilation off, ``SIMSIM_COMPILE=1`` compiles from the first call (the tests).  If compilation
-fails (no C++ compiler, say), the process falls back to eager once, with a log message, and
-the results are the same.  On CUDA the eager kernels run (Triton's code would not round as
-they do).
+minute, a short study never.  ``SIMSIM_COMPILE=0`` turns compilation off, ``SIMSIM_COMPILE=1``
+compiles from the first call (the tests).  If compilation fails (no C++ compiler, an
+unsupported Python), the process falls back to eager, with a log message, and the results are
+the same.  On CUDA the eager kernels run (Triton's code would not round as they do).  The
+compilation sets inductor's ``compile_threads`` to 1 for the process (no worker pool).
 """
 
 from __future__ import annotations
@@ -40,6 +45,7 @@ import torch
 __all__ = [
     "COMPILE_AFTER_S",
     "COMPILE_MIN_BATCH",
+    "MIN_TORCH",
     "compile_mode",
     "fused",
     "fused_enabled",
@@ -78,10 +84,20 @@ def compile_mode() -> str:
     raise ValueError(f"SIMSIM_COMPILE = {v!r}: allowed values are 0, 1 or auto (or unset)")
 
 
+#: The oldest torch whose inductor is known to keep the eager bits on the CPU (the locked
+#: version; earlier ones turned a division by a constant into a product with its reciprocal).
+MIN_TORCH = (2, 13)
+
+
+def _torch_version() -> tuple[int, int]:
+    major, minor = torch.__version__.split("+")[0].split(".")[:2]
+    return int(major), int("".join(c for c in minor if c.isdigit()) or 0)
+
+
 def fused_enabled(x: torch.Tensor) -> bool:
     """Whether a call on the batch tensor ``x`` (first dimension the batch) runs compiled."""
     mode = compile_mode()
-    if _failed or mode == "off" or x.device.type != "cpu":
+    if _failed or mode == "off" or x.device.type != "cpu" or _torch_version() < MIN_TORCH:
         return False
     if mode == "on":
         return True
@@ -89,23 +105,42 @@ def fused_enabled(x: torch.Tensor) -> bool:
 
 
 def _same_bits(a, b) -> bool:
-    """Whether two tensors, or tuples of them, are equal element for element (NaNs alike)."""
-    if isinstance(a, torch.Tensor):
-        return a.shape == b.shape and bool(torch.equal(a, b) or (
-            torch.isnan(a).equal(torch.isnan(b)) and torch.equal(a.nan_to_num(), b.nan_to_num())
-        ))  # fmt: skip
-    return len(a) == len(b) and all(_same_bits(x, y) for x, y in zip(a, b, strict=True))
+    """Whether two tensors, or tuples of them, hold the same bits (NaNs alike, the sign of a
+    zero counted: inductor compiles with ``-fno-signed-zeros``)."""
+    if not isinstance(a, torch.Tensor):
+        return len(a) == len(b) and all(_same_bits(x, y) for x, y in zip(a, b, strict=True))
+    if a.shape != b.shape or a.dtype != b.dtype:
+        return False
+    if a.dtype != torch.float64:
+        return bool(torch.equal(a, b))
+    nan_a, nan_b = torch.isnan(a), torch.isnan(b)
+    if not torch.equal(nan_a, nan_b):
+        return False
+    bits_a = torch.where(nan_a, 0, a.contiguous().view(torch.int64))
+    bits_b = torch.where(nan_b, 0, b.contiguous().view(torch.int64))
+    return bool(torch.equal(bits_a, bits_b))
+
+
+def _signature(args) -> tuple:
+    """What selects a compiled version: each tensor's shape, strides, dtype and grad flag (and
+    grad mode), each other argument's value.  A new one is checked against eager once."""
+    return (torch.is_grad_enabled(),) + tuple(
+        (tuple(a.shape), a.stride(), a.dtype, a.requires_grad) if isinstance(a, torch.Tensor) else a
+        for a in args
+    )
 
 
 def fused(fn: Callable) -> Callable:
     """``fn`` compiled on its first call (the same bits as ``fn``: module docstring).
 
-    Callers choose between it and ``fn`` by :func:`fused_enabled`.  The first call also runs
-    ``fn`` and compares the two bit for bit.  If compiling or running the compiled code fails,
-    or the bits differ, ``fn`` runs instead, in this call and every later one (a log message
-    says why).
+    Callers choose between it and ``fn`` by :func:`fused_enabled`.  Every call with arguments
+    of a kind not seen before (shapes, strides: :func:`_signature`; a size of 1 or a new layout
+    makes dynamo compile another version) also runs ``fn`` and compares the two bit for bit.
+    If compiling or running the compiled code fails, or the bits differ, ``fn`` runs instead,
+    in this call and every later one of every fused function (a log message says why).
     """
     compiled = None
+    checked: set = set()
 
     @functools.wraps(fn)
     def call(*args):
@@ -113,27 +148,27 @@ def fused(fn: Callable) -> Callable:
         global _failed
         if _failed:
             return fn(*args)
-        first = compiled is None
-        if first:
-            import torch._inductor.config as inductor_config
-
-            # Compile in this process: the runner's workers may not start subprocesses.
-            inductor_config.compile_threads = 1
-            compiled = torch.compile(fn, dynamic=True, fullgraph=True)
         try:
             with warnings.catch_warnings():
                 # torch's compiler stack imports deprecated parts of torch (torch.jit's
                 # script_method, say): its warnings, not this code's.
                 warnings.simplefilter("ignore", DeprecationWarning)
                 warnings.simplefilter("ignore", FutureWarning)
+                if compiled is None:
+                    import torch._inductor.config as inductor_config
+
+                    # Compile in this process: the runner's workers may not start subprocesses.
+                    inductor_config.compile_threads = 1
+                    compiled = torch.compile(fn, dynamic=True, fullgraph=True)
                 out = compiled(*args)
-        except Exception as exc:  # no compiler, an unsupported platform: eager from now on
+        except Exception as exc:  # no compiler, an unsupported Python: eager from now on
             _failed = True
             log.warning("simsim: torch.compile failed (%s); eager kernels from now on", exc)
             return fn(*args)
-        if first:
-            # The first call is checked against eager bit for bit: a torch whose compiler
-            # contracts or reassociates (another version, another platform) is caught here.
+        sig = _signature(args)
+        if sig not in checked:
+            # A torch whose compiler contracts or reassociates (another version, another
+            # platform), or a version compiled for new shapes, is caught here.
             ref = fn(*args)
             if not _same_bits(out, ref):
                 _failed = True
@@ -143,6 +178,9 @@ def fused(fn: Callable) -> Callable:
                     torch.__version__,
                 )  # fmt: skip
                 return ref
+            if len(checked) > 1024:
+                checked.clear()
+            checked.add(sig)
         return out
 
     return call

@@ -287,6 +287,18 @@ def _attitude_block(cos_sin, base_ref, moves, s_cat_body, guide_meas_m, roll_mea
     return d_exp, angles_end
 
 
+def _attitude(*args) -> tuple[Tensor, Tensor]:
+    """:func:`_attitude_block` with :func:`_cos_sin` (the arguments after ``cos_sin``), fused
+    where :func:`fullsim.compiled.fused_enabled` says so: the fused series path holds only if
+    every angle it met was below the series' bound, as each :func:`_cos_sin` would have
+    checked; otherwise the block is rerun eagerly, so the result is the eager one either way."""
+    if fused_enabled(args[0]):
+        d_exp, angles, a_max = _attitude_block_series(*args)
+        if float(a_max) < _SERIES_MAX_RAD:
+            return d_exp, angles
+    return _attitude_block(_cos_sin, *args)
+
+
 @fused
 def _attitude_block_series(*args):
     """:func:`_attitude_block` by the series only, and the largest |angle| the series met
@@ -522,13 +534,5 @@ class Processing:
         moves = out[:, n_resid : n_resid + 9].unflatten(1, (3, 3))  # [B, i, c, k]
         args = (base_ref, moves, self.setup.s_cat_body, guide_meas_m, roll_meas_rad,
                 self.angles, self.gain.guide, self.gain.roll, n_iter)  # fmt: skip
-        if fused_enabled(base_ref):
-            # The series path fused (fullsim.compiled: the same bits); it holds only if every
-            # angle it met was below the series' bound, as _cos_sin would have checked.
-            d_exp, angles, a_max = _attitude_block_series(*args)
-            if float(a_max) >= _SERIES_MAX_RAD:
-                d_exp, angles = _attitude_block(_cos_sin, *args)
-        else:
-            d_exp, angles = _attitude_block(_cos_sin, *args)
-        self.angles = angles
+        d_exp, self.angles = _attitude(*args)
         return d_exp, closure

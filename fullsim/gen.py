@@ -359,6 +359,13 @@ class BlockGen:
             self._mapped = (gauge_map, table.transpose(1, 2).contiguous())
         return self._mapped[1], self.psi_t
 
+    def gauges(self, j0: int, k: int) -> Tensor:
+        """Gauge lengths ``[B, k, M]`` of the steps ``j0 … j0 + k − 1`` (still or vibrating),
+        without the truth delays (the surrogate's first step takes its gauges explicitly)."""
+        if not self.vibrating:
+            return self.static.gauge0_m.expand(self.static.t0_tile_s.shape[0], k, -1)
+        return self._gauges(j0, k)
+
     def _gauges(self, j0: int, k: int) -> Tensor:
         """Gauge lengths ``[B, k, M]`` of the vibrating structure."""
         B = self.gauge_s.shape[0]

@@ -16,7 +16,14 @@ import torch
 
 import fullsim.compiled as compiled
 from fastsim.run import simulate_batch_fast
-from fullsim.dp import _attitude_block, _attitude_block_series, _cos_sin_series
+from fullsim.dp import (
+    _SERIES_MAX_RAD,
+    _attitude,
+    _attitude_block,
+    _attitude_block_series,
+    _cos_sin,
+    _cos_sin_series,
+)
 from fullsim.gen import _vibrating_truth, _vibrating_truth_fused
 from fullsim.run import simulate_batch
 from tests.fastsim.test_block_equivalence import _rows
@@ -67,13 +74,40 @@ def test_fused_kernels_give_the_eager_bits(B, k):
     args = _attitude_inputs(B, k, seed=B + k)
     d_ref, ang_ref = _attitude_block(_cos_sin_series, *args)
     d_new, ang_new, a_max = _attitude_block_series(*args)
-    assert torch.equal(d_new, d_ref) and torch.equal(ang_new, ang_ref)
-    # The largest angle the series met: the start attitude or an iterate, all ~1e-6 rad.
-    assert 0.0 < float(a_max) < 1e-3
-    assert float(a_max) >= float(args[5].abs().max())
+    assert compiled._same_bits((d_new, ang_new), (d_ref, ang_ref))
+    # The largest angle the series met: that of every cos_sin call, iterates included.
+    met = []
+
+    def recorder(xs):
+        met.extend(float(x.abs().max()) for x in xs)
+        return _cos_sin_series(xs)
+
+    _attitude_block(recorder, *args)
+    assert float(a_max) == max(met) and 0.0 < float(a_max) < _SERIES_MAX_RAD
     v_args = _vibration_inputs(B, k, seed=2 * B + k)
-    assert torch.equal(_vibrating_truth_fused(*v_args), _vibrating_truth(*v_args))
+    assert compiled._same_bits(_vibrating_truth_fused(*v_args), _vibrating_truth(*v_args))
     assert not compiled._failed  # the fused kernels ran, not the fallback
+
+
+@pytest.mark.parametrize("case", ["series", "start beyond", "iterate beyond"])
+def test_the_attitude_falls_back_where_the_series_would_not_hold(case, monkeypatch):
+    """Angles at or past the series' bound (1e-3 rad): the fused path must give way to the
+    eager one, which takes exact cosines there, whether the start or only an iterate is out."""
+    args = list(_attitude_inputs(64, 20, seed=11))
+    if case == "start beyond":
+        args[5] = args[5] + 2e-3  # the block's starting attitude
+    elif case == "iterate beyond":
+        args[4] = args[4] + 4e-3  # a roll measurement that the first iteration pulls towards
+    ref = _attitude_block(_cos_sin, *args)
+    a_max = float(_attitude_block_series(*args)[2])
+    assert (a_max < _SERIES_MAX_RAD) == (case == "series")
+    if case == "iterate beyond":
+        assert float(args[5].abs().max()) < _SERIES_MAX_RAD  # only an iterate is out
+        # the series would not give the exact result here (so the fallback is needed)
+        assert not compiled._same_bits(_attitude_block(_cos_sin_series, *args), ref)
+    monkeypatch.setenv("SIMSIM_COMPILE", "1")
+    assert compiled._same_bits(_attitude(*args), ref)
+    assert not compiled._failed
 
 
 @pytest.mark.parametrize("tau_ms", [10, 100])
@@ -124,6 +158,56 @@ def test_the_default_waits_for_a_long_lived_process(monkeypatch):
     monkeypatch.setenv("SIMSIM_COMPILE", "yes")
     with pytest.raises(ValueError, match="SIMSIM_COMPILE.*0, 1 or auto"):
         compiled.fused_enabled(big)
+
+
+def test_a_compiler_that_cannot_start_falls_back_to_eager(monkeypatch, caplog):
+    """torch.compile itself raising (an unsupported Python, say) is caught too."""
+
+    def refuse(fn, **kwargs):
+        raise RuntimeError("Dynamo is not supported on this Python")
+
+    monkeypatch.setattr(compiled, "_failed", False)
+    monkeypatch.setattr(compiled.torch, "compile", refuse)
+    f = compiled.fused(lambda x: 2.0 * x + 1.0)
+    x = torch.arange(5, dtype=torch.float64)
+    with caplog.at_level("WARNING", logger="fullsim.compiled"):
+        assert torch.equal(f(x), 2.0 * x + 1.0)
+        assert torch.equal(f(x), 2.0 * x + 1.0)  # and not retried
+    assert caplog.text.count("not supported") == 1 and compiled._failed
+
+
+def test_bits_are_compared_exactly():
+    a = torch.tensor([0.0, 1.0, float("nan"), float("inf")], dtype=torch.float64)
+    assert compiled._same_bits(a, a.clone())
+    assert not compiled._same_bits(a, torch.tensor([-0.0, 1.0, float("nan"), float("inf")]))
+    big = torch.finfo(torch.float64).max
+    assert not compiled._same_bits(a, torch.tensor([0.0, 1.0, float("nan"), big]))
+    assert not compiled._same_bits(a, torch.tensor([0.0, 1.0, 2.0, float("inf")]))
+
+
+def test_a_new_kind_of_call_is_checked_again(monkeypatch, caplog):
+    """A version compiled for new shapes is compared with eager on its first call too."""
+    monkeypatch.setattr(compiled, "_failed", False)
+
+    def wrong_for_long_inputs(fn, **kwargs):
+        return lambda x: fn(x) + (1.0 if x.shape[0] > 5 else 0.0)
+
+    monkeypatch.setattr(compiled.torch, "compile", wrong_for_long_inputs)
+    f = compiled.fused(lambda x: 2.0 * x + 1.0)
+    x = torch.arange(5, dtype=torch.float64)
+    assert torch.equal(f(x), 2.0 * x + 1.0) and not compiled._failed
+    with caplog.at_level("WARNING", logger="fullsim.compiled"):
+        y = torch.arange(9, dtype=torch.float64)
+        assert torch.equal(f(y), 2.0 * y + 1.0)
+    assert compiled._failed and "does not give the eager bits" in caplog.text
+
+
+def test_an_older_torch_is_not_compiled(monkeypatch):
+    monkeypatch.setenv("SIMSIM_COMPILE", "1")
+    monkeypatch.setattr(compiled.torch, "__version__", "2.12.1+cpu")
+    assert not compiled.fused_enabled(torch.zeros(1000))
+    monkeypatch.setattr(compiled.torch, "__version__", "2.13.0+cpu")
+    assert compiled.fused_enabled(torch.zeros(1000))
 
 
 def test_a_failed_compilation_falls_back_to_eager(monkeypatch, caplog):
