@@ -475,7 +475,7 @@ def solve(
         Estimate one excess noise ε per observation from the fit's own residuals (the ε ≥ 0
         for which χ² with weights 1/(σ² + ε²) equals its degrees of freedom), refit with those
         weights, and report ε and the formal errors that follow from them.  Off: weights
-        1/σ² as in model §13.  See docs/model/13_gridfit.md, "Excess noise".
+        1/σ² as in model §13.  See docs/model/13_grid_solution.md, "Excess noise".
     diagnostics : bool
         Estimate the condition number and the gauge-mode Rayleigh quotients (a few dozen
         extra solves).

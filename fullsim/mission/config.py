@@ -210,8 +210,9 @@ class GridfitSection(_Section):
     tolerance_uas: PosFloat = 1e-3
     max_iterations: Annotated[int, Field(ge=1, le=100)] = 10
     baseline_length: Literal["fixed", "global", "per_tile"] = "fixed"
-    # Weights 1/(σ² + ε²) with ε estimated from the fit's residuals (docs/model/13_gridfit.md):
-    # the metrology random walk leaves an error that each observation's readouts cannot show.
+    # Weights 1/(σ² + ε²) with ε estimated from the fit's residuals
+    # (docs/model/13_grid_solution.md): the metrology random walk leaves an error that each
+    # observation's readouts cannot show.
     excess_noise: bool = True
 
 

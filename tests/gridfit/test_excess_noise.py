@@ -1,6 +1,6 @@
-"""The grid fit's excess noise (docs/model/13_gridfit.md): an oracle root-finder for the estimator,
-a planted excess recovered from synthetic delays, and Monte Carlo of the formal errors with and
-without it."""
+"""The grid fit's excess noise (docs/model/13_grid_solution.md): an oracle root-finder for the
+estimator, a planted excess recovered from synthetic delays, and Monte Carlo of the formal errors
+with and without it."""
 
 from __future__ import annotations
 
