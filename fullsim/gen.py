@@ -387,22 +387,16 @@ class BlockGen:
         t = st.t0_tile_s[:, None] + (steps + 0.5) * st.step_s  # [B, k]
         # Component by component with the steps last: angles 3 × [B, k], baselines [B, 3, 3, k].
         ang = rocking_components(t, st.rock_amplitude_rad, st.rock_slot_s)  # 3 × [B, k]
-        B = t.shape[0]
-        lengths = None
+        lengths = self.gauges(j0, k) if gauges else None
         if not self.vibrating:
-            base = self.base0[..., None].expand(B, -1, -1, k)
-            if gauges:
-                lengths = st.gauge0_m.expand(B, k, -1)
-        else:
-            args = (self.end_s, self.end_c, self.end_cos_psi[..., j0 : j0 + k],
-                    self.end_sin_psi[..., j0 : j0 + k], self.base0, *self.v, *ang,
-                    self.star_baseline)  # fmt: skip
-            # Elementwise only, so fused kernels give the same bits (fullsim.compiled).
-            truth = _vibrating_truth_fused if fused_enabled(t) else _vibrating_truth
-            if gauges:
-                lengths = self._gauges(j0, k)
-            return GenOut(truth(*args), lengths, ang[0])
-        return GenOut(_truth_delays(self.v, ang, base, self.star_baseline), lengths, ang[0])
+            base = self.base0[..., None].expand(t.shape[0], -1, -1, k)
+            return GenOut(_truth_delays(self.v, ang, base, self.star_baseline), lengths, ang[0])
+        args = (self.end_s, self.end_c, self.end_cos_psi[..., j0 : j0 + k],
+                self.end_sin_psi[..., j0 : j0 + k], self.base0, *self.v, *ang,
+                self.star_baseline)  # fmt: skip
+        # Elementwise only, so fused kernels give the same bits (fullsim.compiled).
+        truth = _vibrating_truth_fused if fused_enabled(t) else _vibrating_truth
+        return GenOut(truth(*args), lengths, ang[0])
 
 
 def _vibrating_truth(end_s, end_c, end_cos, end_sin, base0, vx, vy, vz, ax, ay, az, star_baseline):

@@ -110,6 +110,17 @@ def test_the_attitude_falls_back_where_the_series_would_not_hold(case, monkeypat
     assert not compiled._failed
 
 
+def _assert_fused_equals_eager(monkeypatch, simulate) -> None:
+    """``simulate()``'s delay table eager and fused: the same bits, and the fused path ran."""
+    out = {}
+    for mode in ("0", "1"):
+        monkeypatch.setenv("SIMSIM_COMPILE", mode)
+        with torch.no_grad():
+            out[mode] = simulate().delays
+    assert not compiled._failed  # the fused kernels ran, not the fallback
+    pd.testing.assert_frame_equal(out["1"], out["0"], check_exact=True)
+
+
 @pytest.mark.parametrize("tau_ms", [10, 100])
 def test_a_fused_surrogate_batch_gives_the_eager_bits(
     config_test_scale, schedule_test_scale, tau_ms, monkeypatch
@@ -118,13 +129,7 @@ def test_a_fused_surrogate_batch_gives_the_eager_bits(
         fastsim={"step_ms": float(tau_ms)}, schedule={"integration_s": 3.0}
     )
     rt, ra, gm = _rows(schedule_test_scale, np.r_[0:14, 4000:4005])
-    out = {}
-    for mode in ("0", "1"):
-        monkeypatch.setenv("SIMSIM_COMPILE", mode)
-        with torch.no_grad():
-            out[mode] = simulate_batch_fast(cfg, 3, rt, ra, gm).delays
-    assert not compiled._failed  # the fused kernels ran, not the fallback
-    pd.testing.assert_frame_equal(out["1"], out["0"], check_exact=True)
+    _assert_fused_equals_eager(monkeypatch, lambda: simulate_batch_fast(cfg, 3, rt, ra, gm))
 
 
 def test_a_fused_full_simulator_batch_gives_the_eager_bits(
@@ -133,13 +138,7 @@ def test_a_fused_full_simulator_batch_gives_the_eager_bits(
     """StepGen's truth, fused, in the 1 kHz loop (feed-forward included): the same delays."""
     cfg = config_test_scale.with_overrides(schedule={"integration_s": 0.2})
     rt, ra, gm = _rows(schedule_test_scale, np.r_[0:5, 4000:4003])
-    out = {}
-    for mode in ("0", "1"):
-        monkeypatch.setenv("SIMSIM_COMPILE", mode)
-        with torch.no_grad():
-            out[mode] = simulate_batch(cfg, 3, rt, ra, gm).delays
-    assert not compiled._failed
-    pd.testing.assert_frame_equal(out["1"], out["0"], check_exact=True)
+    _assert_fused_equals_eager(monkeypatch, lambda: simulate_batch(cfg, 3, rt, ra, gm))
 
 
 def test_the_default_waits_for_a_long_lived_process(monkeypatch):
