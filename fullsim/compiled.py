@@ -89,15 +89,20 @@ def compile_mode() -> str:
 MIN_TORCH = (2, 13)
 
 
-def _torch_version() -> tuple[int, int]:
-    major, minor = torch.__version__.split("+")[0].split(".")[:2]
+def _version(text: str) -> tuple[int, int]:
+    """(major, minor) of a torch version string such as ``"2.13.0+cpu"``."""
+    major, minor = text.split("+")[0].split(".")[:2]
     return int(major), int("".join(c for c in minor if c.isdigit()) or 0)
+
+
+#: Whether this process's torch may be compiled (read once: the gate runs every millisecond).
+_TORCH_OK = _version(torch.__version__) >= MIN_TORCH
 
 
 def fused_enabled(x: torch.Tensor) -> bool:
     """Whether a call on the batch tensor ``x`` (first dimension the batch) runs compiled."""
     mode = compile_mode()
-    if _failed or mode == "off" or x.device.type != "cpu" or _torch_version() < MIN_TORCH:
+    if _failed or mode == "off" or x.device.type != "cpu" or not _TORCH_OK:
         return False
     if mode == "on":
         return True

@@ -202,10 +202,14 @@ def test_a_new_kind_of_call_is_checked_again(monkeypatch, caplog):
 
 
 def test_an_older_torch_is_not_compiled(monkeypatch):
+    assert compiled._version("2.12.1+cpu") < compiled.MIN_TORCH
+    assert compiled._version("2.13.0+cpu") >= compiled.MIN_TORCH
+    assert compiled._version("2.14.0a0+git1234") >= compiled.MIN_TORCH
+    assert compiled._TORCH_OK == (compiled._version(torch.__version__) >= compiled.MIN_TORCH)
     monkeypatch.setenv("SIMSIM_COMPILE", "1")
-    monkeypatch.setattr(compiled.torch, "__version__", "2.12.1+cpu")
+    monkeypatch.setattr(compiled, "_TORCH_OK", False)
     assert not compiled.fused_enabled(torch.zeros(1000))
-    monkeypatch.setattr(compiled.torch, "__version__", "2.13.0+cpu")
+    monkeypatch.setattr(compiled, "_TORCH_OK", True)
     assert compiled.fused_enabled(torch.zeros(1000))
 
 
