@@ -44,6 +44,8 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fullsim.compiled import fused, fused_enabled
+
 __all__ = [
     "bin_wavelengths_m",
     "pzt_cells_m",
@@ -303,6 +305,30 @@ def poisson_from_normal(mean: Tensor, z: Tensor) -> Tensor:
     times that bound of an integer (about 2 % of the cells of a 30-count fringe, every cell
     below μ ≈ 0.2), the integer is settled by exact incomplete-gamma CDF comparisons.
     """
+    # The expansion and the integer it decides, elementwise over every cell: one fused loop
+    # where the kernels are compiled (fullsim.compiled), the same bits either way.
+    first = _first_guess_fused if fused_enabled(mean) else _first_guess
+    k, unsure = first(mean, z)
+    # One flat index (index_select) for the unsure cells: a tuple of per-axis indices costs
+    # several times more per gathered element.
+    idx = unsure.reshape(-1).nonzero().squeeze(1)
+    if idx.numel():
+        # The expansion again on the unsure cells only (elementwise: the same bits as on the
+        # whole tensor).  Start the search at floor(x) where the bound puts it within one step
+        # of the answer; elsewhere (small μ, far tails) from the first two terms, whose error
+        # stays within a few steps for every μ (the 1/√μ and 1/μ terms diverge as μ -> 0).
+        z_u = z.reshape(-1).index_select(0, idx)
+        mu_u, x_u, margin_u = _expansion(mean.reshape(-1).index_select(0, idx), z_u)
+        coarse = mu_u + z_u * torch.sqrt(mu_u) + (z_u * z_u + 2.0) / 6.0
+        near = (margin_u < 0.5) & (torch.abs(z_u) <= _Z_EXPANSION_MAX)
+        start = torch.floor(torch.clamp(torch.where(near, x_u, coarse), min=0.0))
+        k = k.reshape(-1).index_copy(0, idx, _poisson_exact(start, mu_u, z_u)).view(k.shape)
+    return k
+
+
+def _expansion(mean: Tensor, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
+    """μ = max(mean, 0), the expansion x of :func:`poisson_from_normal` and its margin (three
+    times its error bound, plus the rounding of x itself for very large μ): elementwise."""
     mu = torch.clamp(mean, min=0.0)
     inv_rs = torch.rsqrt(mu)
     inv_mu = inv_rs * inv_rs
@@ -310,33 +336,33 @@ def poisson_from_normal(mean: Tensor, z: Tensor) -> Tensor:
     x = torch.addcmul(mu, z, mu * inv_rs)
     x = torch.addcmul(x, z2 + 2.0, 1.0 / 6.0 - z * inv_rs / 72.0)
     x = torch.addcmul(x, z2 * (z2 / 270.0 + 7.0 / 810.0) - 8.0 / 405.0, inv_mu)
-    za = torch.abs(z)
-    g = (0.012 * _QUANTILE_SAFETY) + za * z2 * (
+    g = (0.012 * _QUANTILE_SAFETY) + torch.abs(z) * z2 * (
         (0.01 * _QUANTILE_SAFETY) + (0.0075 * _QUANTILE_SAFETY) * z2
     )
-    # The second term covers the rounding of x itself for very large μ.
     margin = torch.addcmul(mu * 1e-14, g, inv_mu * inv_rs)
+    return mu, x, margin
+
+
+def _first_guess(mean: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+    """floor(x) of the expansion and where the bound cannot decide it (``unsure``, bool):
+    elementwise, so :func:`fullsim.compiled.fused` compiles it."""
+    _, x, margin = _expansion(mean, z)
     k = torch.floor(x)
     dist = 0.5 - torch.abs(x - k - 0.5)
     # NaN (μ = 0 makes the expansion 0/0) fails the comparison, so such cells are unsure.  The
     # bound also implies k >= 0 whenever dist > margin, since the exact x is positive.
-    unsure = ~(dist > margin) | (za > _Z_EXPANSION_MAX)
-    # One flat index (index_select) for the unsure cells: a tuple of per-axis indices costs
-    # several times more per gathered element.
-    idx = unsure.reshape(-1).nonzero().squeeze(1)
-    if idx.numel():
-        # Start the search at floor(x) where the bound puts it within one step of the answer;
-        # elsewhere (small μ, far tails) from the first two terms, whose error stays within a
-        # few steps for every μ (the 1/√μ and 1/μ terms diverge as μ -> 0).
-        def pick(v: Tensor) -> Tensor:
-            return v.reshape(-1).index_select(0, idx)
+    unsure = ~(dist > margin) | (torch.abs(z) > _Z_EXPANSION_MAX)
+    return k, unsure
 
-        mu_u, z_u = pick(mu), pick(z)
-        coarse = mu_u + z_u * torch.sqrt(mu_u) + (z_u * z_u + 2.0) / 6.0
-        near = (pick(margin) < 0.5) & (pick(za) <= _Z_EXPANSION_MAX)
-        start = torch.floor(torch.clamp(torch.where(near, pick(x), coarse), min=0.0))
-        k = k.reshape(-1).index_copy(0, idx, _poisson_exact(start, mu_u, z_u)).view(k.shape)
-    return k
+
+def _first_guess_f64(mean: Tensor, z: Tensor) -> tuple[Tensor, Tensor]:
+    """:func:`_first_guess` with ``unsure`` as 0.0 / 1.0: inductor's CPU code stores a bool
+    (or int8) result ~15x slower than a float64 one (measured, torch 2.13), eager the reverse."""
+    k, unsure = _first_guess(mean, z)
+    return k, unsure.to(torch.float64)
+
+
+_first_guess_fused = fused(_first_guess_f64)
 
 
 def noisy_counts(

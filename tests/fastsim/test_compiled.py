@@ -26,6 +26,7 @@ from fullsim.dp import (
 )
 from fullsim.gen import _vibrating_truth, _vibrating_truth_fused
 from fullsim.run import simulate_batch
+from fullsim.white import _first_guess, _first_guess_fused
 from tests.fastsim.test_block_equivalence import _rows
 
 
@@ -87,6 +88,24 @@ def test_fused_kernels_give_the_eager_bits(B, k):
     v_args = _vibration_inputs(B, k, seed=2 * B + k)
     assert compiled._same_bits(_vibrating_truth_fused(*v_args), _vibrating_truth(*v_args))
     assert not compiled._failed  # the fused kernels ran, not the fallback
+
+
+@pytest.mark.parametrize("shape", [(3,), (130, 4, 8), (37, 4, 7)])
+def test_the_fused_poisson_first_guess_gives_the_eager_bits(shape):
+    """The expansion of fullsim.white.poisson_from_normal and the cells it cannot decide:
+    dark and bright fringe cells, μ = 0 (NaN, so unsure) and far tails, on three shapes."""
+    rng = np.random.default_rng(int(np.prod(shape)))
+    mean = np.where(
+        rng.random(shape) < 0.3, rng.uniform(0.0, 3.0, shape), rng.uniform(20, 40, shape)
+    )
+    mean.flat[0] = 0.0
+    z = 3.0 * rng.standard_normal(shape)
+    k, unsure = _first_guess_fused(torch.from_numpy(mean), torch.from_numpy(z))
+    k_ref, unsure_ref = _first_guess(torch.from_numpy(mean), torch.from_numpy(z))
+    assert unsure_ref.dtype == torch.bool and unsure.dtype == torch.float64
+    assert compiled._same_bits((k, unsure), (k_ref, unsure_ref.to(torch.float64)))
+    assert bool(unsure_ref.flatten()[0]) and (shape == (3,) or not bool(unsure_ref.all()))
+    assert not compiled._failed  # the fused kernel ran, not the fallback
 
 
 @pytest.mark.parametrize("case", ["series", "start beyond", "iterate beyond"])

@@ -15,6 +15,7 @@ import pytest
 import torch
 from scipy import integrate, special, stats
 
+import fullsim.compiled as compiled
 from fullsim.fring import estimate_fringes, fit_matrices, reference_fit_scipy
 from fullsim.white import (
     bin_wavelengths_m,
@@ -120,7 +121,11 @@ def _poisson_quantile_by_search(mu: float, z: float) -> int:
     return int(ks[np.argmax(ok)])
 
 
-def test_poisson_inversion_equals_the_exact_quantile():
+@pytest.mark.parametrize("fused", ["0", "1"])
+def test_poisson_inversion_equals_the_exact_quantile(fused, monkeypatch):
+    """Against scipy's exact quantile, with the first guess eager and fused
+    (fullsim.compiled)."""
+    monkeypatch.setenv("SIMSIM_COMPILE", fused)
     rng = np.random.default_rng(3)
     n = 100_000
     mu = np.concatenate(
@@ -147,6 +152,7 @@ def test_poisson_inversion_equals_the_exact_quantile():
     got = poisson_from_normal(_t(mm), _t(zz)).numpy()
     ref = [_poisson_quantile_by_search(m, v) for m, v in zip(mm, zz, strict=True)]
     np.testing.assert_array_equal(got, ref)
+    assert not compiled._failed
 
 
 def test_poisson_counts_have_poisson_moments():
