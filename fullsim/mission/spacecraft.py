@@ -223,9 +223,12 @@ def gauge_lengths(positions_m: Tensor, geometry: Geometry = SIM_CLASSIC) -> Tens
         Gauge lengths |x_second − x_first|, metres.
     """
     # One matmul with the ±1/0 incidence matrix gives exact differences (adding zeros rounds
-    # nothing) at a fraction of the cost of fancy indexing; the [..., 3, M] layout avoids
-    # torch's slow reductions over a last dimension of size 3.
-    diff = positions_m.transpose(-1, -2) @ _incidence_t(geometry, positions_m.device)
+    # nothing, in any order or blocking) at a fraction of the cost of fancy indexing; the
+    # [..., 3, M] layout avoids torch's slow reductions over a last dimension of size 3.  One
+    # 2-D product over the batch's rows: half the time of a batched one of [3, N] matrices.
+    inc = _incidence_t(geometry, positions_m.device)
+    rows = positions_m.transpose(-1, -2).reshape(-1, positions_m.shape[-2])  # [(...) 3, N]
+    diff = (rows @ inc).view(*positions_m.shape[:-2], 3, inc.shape[-1])
     sq = diff * diff
     return torch.sqrt(sq[..., 0, :] + sq[..., 1, :] + sq[..., 2, :])
 
