@@ -1,7 +1,8 @@
 """Fused CPU kernels for the simulators' elementwise chains (torch.compile, same bits as eager).
 
 In: a pure tensor function (elementwise arithmetic: additions, multiplications, divisions,
-square roots, comparisons, maxima; no sums and no transcendental functions).  Out: the same
+reciprocal square roots, comparisons, maxima; no sums, no square roots and no transcendental
+functions).  Out: the same
 function, run either as written (eager torch, one kernel per operation) or compiled by
 torch's inductor into one fused C++ loop per chain.
 
@@ -11,7 +12,10 @@ kernel rounds it, in the same order: no fused multiply-adds and no reassociation
 ``-fno-signed-zeros``, so the sign of a zero could differ; the check below counts it).  Sums (a
 vectorised sum adds in another order) and transcendental functions (eager and compiled code
 may take different vector and scalar paths) are left outside the compiled functions; a
-maximum is exact in any order.  Torch before :data:`MIN_TORCH` is not used (its inductor
+maximum is exact in any order.  So are square roots: eager ``torch.sqrt`` on float64 goes
+through MKL's vector math, which is not always correctly rounded (41 of 4096 uniform inputs
+on the AVX2 development host differ from numpy's by an ulp), while the compiled loop takes the
+CPU's correctly rounded instruction; ``torch.rsqrt`` is 1 / sqrt by that instruction in both.  Torch before :data:`MIN_TORCH` is not used (its inductor
 turned a division by a constant into a product with the reciprocal).  Every call with
 arguments of a new kind (shapes, strides) is checked against eager bit for bit, so a version
 compiled for new shapes, another torch or another platform that rounds otherwise falls back

@@ -45,6 +45,7 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from fullsim.compiled import fused, fused_enabled
 from fullsim.white import cell_sinc
 
 __all__ = [
@@ -242,28 +243,16 @@ def estimate_fringes(
     R = readout_sigma_counts**2 * torch.as_tensor(n_reads, dtype=torch.float64, device=out.device)
     if R.ndim == 1:
         R = R[:, None]
-    cov = R * mats.cov_readout
-    if photon_noise:
-        cov = out[:, 3 * nb :] + cov
-    s_aa, s_ab, s_ac, s_bb, s_bc, s_cc = cov.view(-1, 6, nb).unbind(1)
-    bb, cc, bc = b * b, c * c, b * c
-    A2 = bb + cc
-    A = torch.sqrt(A2)
-    s_perp = cc * s_bb - 2.0 * bc * s_bc + bb * s_cc
-    inv_A4 = 1.0 / (A2 * A2)
-    phase = torch.atan2(-c, b)
-    contrast = A / a
-    if bias_correction:
-        phase = phase - ((bb - cc) * s_bc - bc * (s_bb - s_cc)) * inv_A4
-        inv_a = 1.0 / a
-        contrast = contrast - inv_a * (
-            contrast * inv_a * s_aa - (b * s_ab + c * s_ac) * inv_a / A + 0.5 * s_perp / (A * A2)
-        )
-    var_phase = s_perp * inv_A4
+    # The elementwise rest in one loop where kernels are compiled (fullsim.compiled; the
+    # arctangent, the square root and the sums stay eager, so the bits are the same either way).
+    amp = torch.sqrt(b * b + c * c)
+    per_bin = _per_bin_fused if fused_enabled(counts) else _per_bin
+    phase, contrast, var_phase, w, wp = per_bin(
+        out, R, mats.cov_readout, torch.atan2(-c, b), amp, nb, photon_noise, bias_correction,
+        phase_sigma_floor_rad**2,
+    )  # fmt: skip
     delay = phase @ mats.delay_weights
     delay_sigma = torch.sqrt(var_phase @ mats.k2) / mats.sum_k2
-    w = 1.0 / (var_phase + phase_sigma_floor_rad**2)
-    wp = w * phase
     s1 = wp @ mats.k_per_m
     chi2 = (wp * phase).sum(-1) - s1 * s1 / (w @ mats.k2)
     return FringeEstimate(
@@ -278,6 +267,38 @@ def estimate_fringes(
         b=b,
         c=c,
     )
+
+
+def _per_bin(out, R, cov_readout, phase, A, nb: int, photon_noise: bool, bias_correction: bool,
+             floor2: float):  # fmt: skip
+    """The elementwise part of :func:`estimate_fringes` per readout and bin, ``[B, nb]`` each:
+    the corrected phase, the contrast V̂ s, var φ, the χ² weight w and w φ, from the fit's
+    components ``out [B, 9 nb]``, the readout variance R, the arctangent ``phase``
+    (uncorrected), the amplitude ``A`` = √(b² + c²) and σ_floor² (``floor2``).  No square
+    root inside: eager torch takes it by MKL's vector math, which is not always correctly
+    rounded, and the compiled loop by the CPU's instruction, which is."""
+    a, b, c = out[:, :nb], out[:, nb : 2 * nb], out[:, 2 * nb : 3 * nb]
+    cov = R * cov_readout
+    if photon_noise:
+        cov = out[:, 3 * nb :] + cov
+    s_aa, s_ab, s_ac, s_bb, s_bc, s_cc = cov.view(-1, 6, nb).unbind(1)
+    bb, cc, bc = b * b, c * c, b * c
+    A2 = bb + cc
+    s_perp = cc * s_bb - 2.0 * bc * s_bc + bb * s_cc
+    inv_A4 = 1.0 / (A2 * A2)
+    contrast = A / a
+    if bias_correction:
+        phase = phase - ((bb - cc) * s_bc - bc * (s_bb - s_cc)) * inv_A4
+        inv_a = 1.0 / a
+        contrast = contrast - inv_a * (
+            contrast * inv_a * s_aa - (b * s_ab + c * s_ac) * inv_a / A + 0.5 * s_perp / (A * A2)
+        )
+    var_phase = s_perp * inv_A4
+    w = 1.0 / (var_phase + floor2)
+    return phase, contrast, var_phase, w, w * phase
+
+
+_per_bin_fused = fused(_per_bin)
 
 
 def reference_fit_scipy(

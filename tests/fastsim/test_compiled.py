@@ -24,6 +24,7 @@ from fullsim.dp import (
     _cos_sin,
     _cos_sin_series,
 )
+from fullsim.fring import _per_bin, _per_bin_fused
 from fullsim.gen import _vibrating_truth, _vibrating_truth_fused
 from fullsim.run import simulate_batch
 from fullsim.white import _first_guess, _first_guess_fused
@@ -105,6 +106,27 @@ def test_the_fused_poisson_first_guess_gives_the_eager_bits(shape):
     assert unsure_ref.dtype == torch.bool and unsure.dtype == torch.float64
     assert compiled._same_bits((k, unsure), (k_ref, unsure_ref.to(torch.float64)))
     assert bool(unsure_ref.flatten()[0]) and (shape == (3,) or not bool(unsure_ref.all()))
+    assert not compiled._failed  # the fused kernel ran, not the fallback
+
+
+@pytest.mark.parametrize(
+    ("B", "photon", "bias", "per_row"),
+    [(3, True, True, False), (130, True, True, True), (37, False, False, False)],
+)
+def test_the_fused_fringe_fit_gives_the_eager_bits(B, photon, bias, per_row):
+    """The elementwise part of fullsim.fring.estimate_fringes (covariances, bias corrections,
+    χ² weights) on fit components of a faint and a bright fringe, with and without photon
+    noise and bias correction, one readout variance or one per row."""
+    g = torch.Generator().manual_seed(B)
+    nb = 4
+    out = torch.randn(B, 9 * nb, dtype=torch.float64, generator=g) * 20.0
+    out[:, :nb] = out[:, :nb].abs() + 5.0  # the mean counts a
+    out[:, 3 * nb :] = out[:, 3 * nb :].abs()  # the photon covariances
+    R = torch.full((B, 1), 9.0, dtype=torch.float64) if per_row else torch.tensor(9.0)
+    b, c = out[:, nb : 2 * nb], out[:, 2 * nb : 3 * nb]
+    args = (out, R.double(), torch.rand(6 * nb, dtype=torch.float64, generator=g),
+            torch.atan2(-c, b), torch.sqrt(b * b + c * c), nb, photon, bias, 1e-6)  # fmt: skip
+    assert compiled._same_bits(_per_bin_fused(*args), _per_bin(*args))
     assert not compiled._failed  # the fused kernel ran, not the fallback
 
 
