@@ -12,11 +12,13 @@ kernel rounds it, in the same order: no fused multiply-adds and no reassociation
 ``-fno-signed-zeros``, so the sign of a zero could differ; the check below counts it).  Sums (a
 vectorised sum adds in another order) and transcendental functions (eager and compiled code
 may take different vector and scalar paths) are left outside the compiled functions; a
-maximum is exact in any order.  So are square roots: eager ``torch.sqrt`` on float64 goes
-through MKL's vector math, which is not always correctly rounded (41 of 4096 uniform inputs
-on the AVX2 development host differ from numpy's by an ulp), while the compiled loop takes the
-CPU's correctly rounded instruction; ``torch.rsqrt`` is 1 / sqrt by that instruction in both.  Torch before :data:`MIN_TORCH` is not used (its inductor
-turned a division by a constant into a product with the reciprocal).  Every call with
+maximum is exact in any order.  So are square roots: eager ``torch.sqrt`` on float64 is not
+always correctly rounded on the project's CPU build (84 of 8192 uniform inputs in [1, 2) differ
+from numpy's by an ulp on the AVX2 development host, contiguous or strided), while the
+compiled loop's is, so the two differ on some inputs (the check caught it on its first call);
+``torch.rsqrt`` gives the same bits both ways (the tests hold it).  Torch before
+:data:`MIN_TORCH` is not used (its inductor turned a division by a constant into a product
+with the reciprocal).  Every call with
 arguments of a new kind (shapes, strides) is checked against eager bit for bit, so a version
 compiled for new shapes, another torch or another platform that rounds otherwise falls back
 to eager; the tests compare them on several shapes and whole batches

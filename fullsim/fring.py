@@ -275,8 +275,8 @@ def _per_bin(out, R, cov_readout, phase, A, nb: int, photon_noise: bool, bias_co
     the corrected phase, the contrast V̂ s, var φ, the χ² weight w and w φ, from the fit's
     components ``out [B, 9 nb]``, the readout variance R, the arctangent ``phase``
     (uncorrected), the amplitude ``A`` = √(b² + c²) and σ_floor² (``floor2``).  No square
-    root inside: eager torch takes it by MKL's vector math, which is not always correctly
-    rounded, and the compiled loop by the CPU's instruction, which is."""
+    root inside: eager torch's is not always correctly rounded and the compiled loop's is
+    (:mod:`fullsim.compiled`)."""
     a, b, c = out[:, :nb], out[:, nb : 2 * nb], out[:, 2 * nb : 3 * nb]
     cov = R * cov_readout
     if photon_noise:
