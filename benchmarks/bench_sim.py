@@ -12,7 +12,8 @@ Every figure comes from one run of this script, so the ratios compare like with 
 
 Floor.  The same run measures the primitive costs on the same device and thread count (one
 torch thread): a Poisson variate at mean 30 (the cheapest of numpy's generator, torch.poisson
-and the project's exact inversion ``poisson_from_normal`` with its normal), a standard normal
+and the project's exact inversion ``poisson_from_normal`` plus the normal it inverts, counted at
+the cheapest normal's cost; fused where ``--compile on``), a standard normal
 (numpy's generator, as the keyed streams draw them), a float64 cosine and one elementwise
 multiply-add, each on 10⁶ elements.  The floor of a simulator is the work no implementation can
 avoid, counted from the model (``--device cuda`` counts the same):
@@ -97,6 +98,7 @@ def primitive_costs(device: str = "cpu") -> dict:
     rng = np.random.default_rng(0)
     x = torch.rand(1_000_000, dtype=torch.float64, device=dev)
     mu = torch.full((1_000_000,), 30.0, dtype=torch.float64, device=dev)
+    z = torch.randn(1_000_000, dtype=torch.float64, device=dev)
     sync = torch.cuda.synchronize if dev.type == "cuda" else (lambda: None)
 
     def timed(f):
@@ -114,17 +116,14 @@ def primitive_costs(device: str = "cpu") -> dict:
         ),
         "poisson_numpy": _ns_per_element(lambda n: rng.poisson(30.0, n)),
         "poisson_torch": _ns_per_element(timed(lambda n: torch.poisson(mu[:n]))),
-        "poisson_inversion": _ns_per_element(
-            timed(
-                lambda n: poisson_from_normal(
-                    mu[:n], torch.randn(n, dtype=torch.float64, device=dev)
-                )
-            )
-        ),  # fmt: skip
+        # The inversion on pre-drawn normals; its normal is added below at the cheapest
+        # normal's cost (the simulators draw them from numpy's keyed streams).
+        "poisson_inversion": _ns_per_element(timed(lambda n: poisson_from_normal(mu[:n], z[:n]))),
         "cos": _ns_per_element(timed(lambda n: torch.cos(x[:n]))),
         "fma": _ns_per_element(timed(lambda n: x[:n] * 1.0000001 + 0.5)),
     }
     out["normal"] = min(out["normal_numpy"], out["normal_torch"])
+    out["poisson_inversion"] += out["normal"]
     out["poisson"] = min(out["poisson_numpy"], out["poisson_torch"], out["poisson_inversion"])
     return out
 
