@@ -2,9 +2,8 @@
 
 In: a pure tensor function (elementwise arithmetic: additions, multiplications, divisions,
 reciprocal square roots, comparisons, maxima; no sums, no square roots and no transcendental
-functions).  Out: the same
-function, run either as written (eager torch, one kernel per operation) or compiled by
-torch's inductor into one fused C++ loop per chain.
+functions).  Out: the same function, run either as written (eager torch, one kernel per
+operation) or compiled by torch's inductor into one fused C++ loop per chain.
 
 Why it keeps the bits.  Inductor compiles its C++ with ``-ffp-contract=off`` and without
 ``-funsafe-math-optimizations`` (torch's defaults), so every operation rounds as the eager
@@ -18,11 +17,11 @@ from numpy's by an ulp on the AVX2 development host, contiguous or strided), whi
 compiled loop's is, so the two differ on some inputs (the check caught it on its first call);
 ``torch.rsqrt`` gives the same bits both ways (the tests hold it).  Torch before
 :data:`MIN_TORCH` is not used (its inductor turned a division by a constant into a product
-with the reciprocal).  Every call with
-arguments of a new kind (shapes, strides) is checked against eager bit for bit, so a version
-compiled for new shapes, another torch or another platform that rounds otherwise falls back
-to eager; the tests compare them on several shapes and whole batches
-(``tests/fastsim/test_compiled.py``), and the model hashes hold the simulators' delays.
+with the reciprocal).  Every call with arguments of a new kind (shapes, strides) is checked
+against eager bit for bit, so a version compiled for new shapes, another torch or another
+platform that rounds otherwise falls back to eager; the tests compare them on several shapes
+and whole batches (``tests/fastsim/test_compiled.py``), and the model hashes hold the
+simulators' delays.
 
 When.  Compiling costs ~15–25 s once per process even with inductor's on-disk cache warm
 (~40 s cold; symbolic shapes, so a few versions serve every batch size and chunk length),
