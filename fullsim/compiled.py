@@ -1,9 +1,10 @@
 """Fused CPU kernels for the simulators' elementwise chains (torch.compile, same bits as eager).
 
 In: a pure tensor function (elementwise arithmetic: additions, multiplications, divisions,
-reciprocal square roots, comparisons, maxima; no sums, no square roots and no transcendental
-functions).  Out: the same function, run either as written (eager torch, one kernel per
-operation) or compiled by torch's inductor into one fused C++ loop per chain.
+reciprocal square roots, comparisons, maxima; no sums, no square roots, no fused
+multiply-adds such as ``torch.addcmul`` and no transcendental functions).  Out: the same
+function, run either as written (eager torch, one kernel per operation) or compiled by
+torch's inductor into one fused C++ loop per chain.
 
 Why it keeps the bits.  Inductor compiles its C++ with ``-ffp-contract=off`` and without
 ``-funsafe-math-optimizations`` (torch's defaults), so every operation rounds as the eager
@@ -11,11 +12,15 @@ kernel rounds it, in the same order: no fused multiply-adds and no reassociation
 ``-fno-signed-zeros``, so the sign of a zero could differ; the check below counts it).  Sums (a
 vectorised sum adds in another order) and transcendental functions (eager and compiled code
 may take different vector and scalar paths) are left outside the compiled functions; a
-maximum is exact in any order.  So are square roots: eager ``torch.sqrt`` on float64 is not
-always correctly rounded on the project's CPU build (84 of 8192 uniform inputs in [1, 2) differ
-from numpy's by an ulp on the AVX2 development host, contiguous or strided), while the
-compiled loop's is, so the two differ on some inputs (the check caught it on its first call);
-``torch.rsqrt`` gives the same bits both ways (the tests hold it).  Torch before
+maximum is exact in any order.  Square roots are left outside too: eager ``torch.sqrt`` on
+float64 is not always correctly rounded on the project's CPU build (84 of 8192 uniform inputs
+in [1, 2) differ from numpy's by an ulp on the AVX2 development host, contiguous or strided),
+while the compiled loop's is, so the two differ on some inputs (the check caught it on its
+first call); ``torch.rsqrt`` gives the same bits both ways (the tests hold it).  And so are
+eager ``torch.addcmul`` and ``torch.lerp``, which are fused multiply-adds on the CPU (one
+rounding; about a quarter of random inputs differ from a product then a sum), where the
+compiled loop multiplies and adds (an independent review found it: the one-time check on a
+call's first data can miss such a difference when a comparison absorbs it).  Torch before
 :data:`MIN_TORCH` is not used (its inductor turned a division by a constant into a product
 with the reciprocal).  Every call with arguments of a new kind (shapes, strides) is checked
 against eager bit for bit, so a version compiled for new shapes, another torch or another
@@ -105,13 +110,14 @@ _TORCH_OK = _version(torch.__version__) >= MIN_TORCH
 
 
 def fused_enabled(x: torch.Tensor) -> bool:
-    """Whether a call on the batch tensor ``x`` (first dimension the batch) runs compiled."""
+    """Whether a call on the batch tensor ``x`` (first dimension the batch; a 0-d tensor is a
+    batch of one) runs compiled."""
     mode = compile_mode()
     if _failed or mode == "off" or x.device.type != "cpu" or not _TORCH_OK:
         return False
     if mode == "on":
         return True
-    return x.shape[0] >= COMPILE_MIN_BATCH and _work_s >= COMPILE_AFTER_S
+    return x.ndim > 0 and x.shape[0] >= COMPILE_MIN_BATCH and _work_s >= COMPILE_AFTER_S
 
 
 def _same_bits(a, b) -> bool:

@@ -270,13 +270,13 @@ def estimate_fringes(
 
 
 def _per_bin(out, R, cov_readout, phase, A, nb: int, photon_noise: bool, bias_correction: bool,
-             floor2: float):  # fmt: skip
+             phase_floor2_rad2: float):  # fmt: skip
     """The elementwise part of :func:`estimate_fringes` per readout and bin, ``[B, nb]`` each:
     the corrected phase, the contrast V̂ s, var φ, the χ² weight w and w φ, from the fit's
     components ``out [B, 9 nb]``, the readout variance R, the arctangent ``phase``
-    (uncorrected), the amplitude ``A`` = √(b² + c²) and σ_floor² (``floor2``).  No square
-    root inside: eager torch's is not always correctly rounded and the compiled loop's is
-    (:mod:`fullsim.compiled`)."""
+    (uncorrected), the amplitude ``A`` = √(b² + c²) and σ_floor² (``phase_floor2_rad2``,
+    rad²).  No square root inside: eager torch's is not always correctly rounded and the
+    compiled loop's is (:mod:`fullsim.compiled`)."""
     a, b, c = out[:, :nb], out[:, nb : 2 * nb], out[:, 2 * nb : 3 * nb]
     cov = R * cov_readout
     if photon_noise:
@@ -294,7 +294,7 @@ def _per_bin(out, R, cov_readout, phase, A, nb: int, photon_noise: bool, bias_co
             contrast * inv_a * s_aa - (b * s_ab + c * s_ac) * inv_a / A + 0.5 * s_perp / (A * A2)
         )
     var_phase = s_perp * inv_A4
-    w = 1.0 / (var_phase + floor2)
+    w = 1.0 / (var_phase + phase_floor2_rad2)
     return phase, contrast, var_phase, w, w * phase
 
 

@@ -333,13 +333,17 @@ def _expansion(mean: Tensor, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     inv_rs = torch.rsqrt(mu)
     inv_mu = inv_rs * inv_rs
     z2 = z * z
-    x = torch.addcmul(mu, z, mu * inv_rs)
-    x = torch.addcmul(x, z2 + 2.0, 1.0 / 6.0 - z * inv_rs / 72.0)
-    x = torch.addcmul(x, z2 * (z2 / 270.0 + 7.0 / 810.0) - 8.0 / 405.0, inv_mu)
+    # Products and sums as separate operations, not torch.addcmul: eager addcmul is a fused
+    # multiply-add on the CPU (one rounding) and compiled code is not (fullsim.compiled).  The
+    # integers do not depend on it: a last-bit change of x or of the margin can only move a
+    # cell between the sure and the unsure side where both give the exact quantile.
+    x = mu + z * (mu * inv_rs)
+    x = x + (z2 + 2.0) * (1.0 / 6.0 - z * inv_rs / 72.0)
+    x = x + (z2 * (z2 / 270.0 + 7.0 / 810.0) - 8.0 / 405.0) * inv_mu
     g = (0.012 * _QUANTILE_SAFETY) + torch.abs(z) * z2 * (
         (0.01 * _QUANTILE_SAFETY) + (0.0075 * _QUANTILE_SAFETY) * z2
     )
-    margin = torch.addcmul(mu * 1e-14, g, inv_mu * inv_rs)
+    margin = mu * 1e-14 + g * (inv_mu * inv_rs)
     return mu, x, margin
 
 

@@ -27,7 +27,7 @@ from fullsim.dp import (
 from fullsim.fring import _per_bin, _per_bin_fused
 from fullsim.gen import _vibrating_truth, _vibrating_truth_fused
 from fullsim.run import simulate_batch
-from fullsim.white import _first_guess, _first_guess_fused
+from fullsim.white import _expansion, _first_guess, _first_guess_fused, poisson_from_normal
 from tests.fastsim.test_block_equivalence import _rows
 
 
@@ -107,6 +107,30 @@ def test_the_fused_poisson_first_guess_gives_the_eager_bits(shape):
     assert compiled._same_bits((k, unsure), (k_ref, unsure_ref.to(torch.float64)))
     assert bool(unsure_ref.flatten()[0]) and (shape == (3,) or not bool(unsure_ref.all()))
     assert not compiled._failed  # the fused kernel ran, not the fallback
+
+
+def test_the_fused_poisson_expansion_rounds_as_eager():
+    """The expansion itself (x and the margin, before floor and the comparison absorb a last
+    bit): eager torch.addcmul is a fused multiply-add and a compiled loop is not, so an
+    expansion written with it differs on about a quarter of the cells; as products and sums
+    it must not differ on any."""
+    rng = np.random.default_rng(5)
+    n = 200_000
+    mean = torch.from_numpy(
+        np.where(rng.random(n) < 0.3, rng.uniform(0, 3, n), rng.uniform(20, 40, n))
+    )
+    z = torch.from_numpy(3.0 * rng.standard_normal(n))
+    fused_expansion = compiled.fused(_expansion)
+    assert compiled._same_bits(fused_expansion(mean, z), _expansion(mean, z))
+    assert not compiled._failed
+
+
+def test_the_default_mode_takes_a_0d_poisson_mean(monkeypatch):
+    """A 0-d mean is a batch of one: the default (auto) mode runs it eagerly, not an
+    IndexError from the batch-size rule."""
+    monkeypatch.delenv("SIMSIM_COMPILE", raising=False)
+    k = poisson_from_normal(torch.tensor(30.0, dtype=torch.float64), torch.tensor(0.3))
+    assert k.ndim == 0 and float(k) == 31.0  # Poisson(30) quantile at Φ(0.3) = 0.618: 31
 
 
 @pytest.mark.parametrize(
