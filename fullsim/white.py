@@ -336,7 +336,8 @@ def _expansion(mean: Tensor, z: Tensor) -> tuple[Tensor, Tensor, Tensor]:
     # Products and sums as separate operations, not torch.addcmul: eager addcmul is a fused
     # multiply-add on the CPU (one rounding) and compiled code is not (fullsim.compiled).  The
     # integers do not depend on it: a last-bit change of x or of the margin can only move a
-    # cell between the sure and the unsure side where both give the exact quantile.
+    # cell between the sure and the unsure side where both give the exact quantile (or start
+    # the search across a CDF tie within rounding, ~1e-16).
     x = mu + z * (mu * inv_rs)
     x = x + (z2 + 2.0) * (1.0 / 6.0 - z * inv_rs / 72.0)
     x = x + (z2 * (z2 / 270.0 + 7.0 / 810.0) - 8.0 / 405.0) * inv_mu
