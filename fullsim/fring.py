@@ -245,11 +245,12 @@ def estimate_fringes(
         R = R[:, None]
     # The elementwise rest in one loop where kernels are compiled (fullsim.compiled; the
     # arctangent, the square root and the sums stay eager, so the bits are the same either way).
-    amp = torch.sqrt(b * b + c * c)
+    bb, cc = b * b, c * c
+    A2 = bb + cc
     per_bin = _per_bin_fused if fused_enabled(counts) else _per_bin
     phase, contrast, var_phase, w, wp = per_bin(
-        out, R, mats.cov_readout, torch.atan2(-c, b), amp, nb, photon_noise, bias_correction,
-        phase_sigma_floor_rad**2,
+        out, R, mats.cov_readout, torch.atan2(-c, b), bb, cc, A2, torch.sqrt(A2), nb,
+        photon_noise, bias_correction, phase_sigma_floor_rad**2,
     )  # fmt: skip
     delay = phase @ mats.delay_weights
     delay_sigma = torch.sqrt(var_phase @ mats.k2) / mats.sum_k2
@@ -269,21 +270,21 @@ def estimate_fringes(
     )
 
 
-def _per_bin(out, R, cov_readout, phase, A, nb: int, photon_noise: bool, bias_correction: bool,
-             phase_floor2_rad2: float):  # fmt: skip
+def _per_bin(out, R, cov_readout, phase, bb, cc, A2, A, nb: int, photon_noise: bool,
+             bias_correction: bool, phase_floor2_rad2: float):  # fmt: skip
     """The elementwise part of :func:`estimate_fringes` per readout and bin, ``[B, nb]`` each:
     the corrected phase, the contrast V̂ s, var φ, the χ² weight w and w φ, from the fit's
     components ``out [B, 9 nb]``, the readout variance R, the arctangent ``phase``
-    (uncorrected), the amplitude ``A`` = √(b² + c²) and σ_floor² (``phase_floor2_rad2``,
-    rad²).  No square root inside: eager torch's is not always correctly rounded and the
-    compiled loop's is (:mod:`fullsim.compiled`)."""
+    (uncorrected), b², c², A² = b² + c² and the amplitude ``A`` = √A² (computed once by the
+    caller) and σ_floor² (``phase_floor2_rad2``, rad²).  No square root inside: eager
+    torch's is not always correctly rounded and the compiled loop's is
+    (:mod:`fullsim.compiled`)."""
     a, b, c = out[:, :nb], out[:, nb : 2 * nb], out[:, 2 * nb : 3 * nb]
     cov = R * cov_readout
     if photon_noise:
         cov = out[:, 3 * nb :] + cov
     s_aa, s_ab, s_ac, s_bb, s_bc, s_cc = cov.view(-1, 6, nb).unbind(1)
-    bb, cc, bc = b * b, c * c, b * c
-    A2 = bb + cc
+    bc = b * c
     s_perp = cc * s_bb - 2.0 * bc * s_bc + bb * s_cc
     inv_A4 = 1.0 / (A2 * A2)
     contrast = A / a

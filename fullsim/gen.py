@@ -400,7 +400,8 @@ class BlockGen:
 
 
 def _vibrating_truth(end_s, end_c, end_cos, end_sin, base0, vx, vy, vz, ax, ay, az, star_baseline):
-    """True delays ``[B, k, 4]`` of :class:`BlockGen` with a vibrating structure: the
+    """True delays ``[B, k, 4]`` of :class:`BlockGen` (and of :class:`StepGen`, its k sub-steps
+    in place of steps) with a vibrating structure: the
     baselines' end points ``end_s ⊙ cos ψ + end_c ⊙ sin ψ`` (``[B, 6, 3, 1]`` by ``[6, 3, k]``),
     the baselines ``base0 [B, 3, 3]`` plus their ends' difference, and :func:`_truth_delays`
     of the directions ``v*`` (``[B, 4, 1]``) and rocking angles ``a*`` (``[B, k]``)."""

@@ -149,7 +149,8 @@ def test_the_fused_fringe_fit_gives_the_eager_bits(B, photon, bias, per_row):
     R = torch.full((B, 1), 9.0, dtype=torch.float64) if per_row else torch.tensor(9.0)
     b, c = out[:, nb : 2 * nb], out[:, 2 * nb : 3 * nb]
     args = (out, R.double(), torch.rand(6 * nb, dtype=torch.float64, generator=g),
-            torch.atan2(-c, b), torch.sqrt(b * b + c * c), nb, photon, bias, 1e-6)  # fmt: skip
+            torch.atan2(-c, b), b * b, c * c, b * b + c * c, torch.sqrt(b * b + c * c), nb,
+            photon, bias, 1e-6)  # fmt: skip
     assert compiled._same_bits(_per_bin_fused(*args), _per_bin(*args))
     assert not compiled._failed  # the fused kernel ran, not the fallback
 
