@@ -100,13 +100,22 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, c
         resid = gauge_errors_mapped(
             su, white_factor, rest, z["gauge_mapped"][:, s], white_scale=scale
         )
-        d_exp[:, s], closure = proc.step_block(resid, guides[:, s], roll_meas[:, s])
+        # The first chunk's step slices copied (same numbers): the attitude block, compiled
+        # for the later chunks' whole-chunk tensors, would otherwise compile a second version
+        # for views whose strides are one step longer than their length.
+        g_s, r_s = (guides[:, s].clone(), roll_meas[:, s].clone()) if first else (guides, roll_meas)
+        d_exp[:, s], closure = proc.step_block(resid, g_s, r_s)
         torch.maximum(clos_max, closure.max(dim=1).values, out=clos_max)
     # ⟨d_line,meas⟩ + δd_wl − ⟨d_expected⟩ over one step, then + B_reg·S_cat.
     diff = (line_meas[..., 0] - d_exp) + sig_wl[:, None, 0] * z["white_light"][..., 0]
     dreg = regularised_delay(diff, 0.0, su.breg_dot_scat[:, None])
     return dreg, g.delay_m[..., 0] - g.delay_m[..., 3]
 
+
+#: Steps whose normals are drawn together, in ms of simulated time (rounded to whole chunks):
+#: each stream continues across draws, so this changes no number, only how many calls are
+#: made (~0.8 µs each, five streams per observation) against the size of the block in memory.
+DRAW_BLOCK_MS = 1000
 
 #: Knot intervals of a chunk up to which its walks ride in the mapped product (2n more columns);
 #: with more (τ ≥ 30 ms, a knot every step at τ ≥ 100 ms) they are interpolated elementwise.
@@ -277,7 +286,7 @@ def simulate_batch_fast(
     knot = max(1, WALK_KNOT_MS // tau)
     chunk = knot * max(1, CHUNK_STEPS // knot)
     # Each stream continues across draws, so the block length changes no number.
-    per_block = chunk * max(1, 1000 // (chunk * tau))
+    per_block = chunk * max(1, DRAW_BLOCK_MS // (chunk * tau))
     nz = su.noise
     gen = BlockGen(su.static, n_steps, su.geometry)
     # The gauges' white errors reach DP only through its map W: the first step's 38 explicit

@@ -35,17 +35,20 @@ So by default (``SIMSIM_COMPILE`` unset) a process compiles, for its batches of 
 :data:`COMPILE_MIN_BATCH` observations, once it has spent :data:`COMPILE_AFTER_S` seconds in
 the simulators (the surrogate counts whole batches, the full simulator every 100 ms block):
 the runner's workers compile early in a campaign, a full-simulator batch after its first
-minute, a short study never.  ``SIMSIM_COMPILE=0`` turns compilation off, ``SIMSIM_COMPILE=1``
-compiles from the first call (the tests).  If compilation fails (no C++ compiler, an
-unsupported Python), the process falls back to eager, with a log message, and the results are
-the same.  On CUDA the eager kernels run (Triton's code would not round as they do).  The
-compilation sets inductor's ``compile_threads`` to 1 for the process (no worker pool).
+minute, a short study never.  ``SIMSIM_COMPILE_AFTER_S`` sets those seconds (a mission run
+sets it to 0 for its own workers when it estimates that each will work for minutes).
+``SIMSIM_COMPILE=0`` turns compilation off, ``SIMSIM_COMPILE=1`` compiles from the first call
+(the tests).  If compilation fails (no C++ compiler, an unsupported Python), the process falls
+back to eager, with a log message, and the results are the same.  On CUDA the eager kernels
+run (Triton's code would not round as they do).  The compilation sets inductor's
+``compile_threads`` to 1 for the process (no worker pool).
 """
 
 from __future__ import annotations
 
 import functools
 import logging
+import math
 import os
 import warnings
 from collections.abc import Callable
@@ -56,6 +59,7 @@ __all__ = [
     "COMPILE_AFTER_S",
     "COMPILE_MIN_BATCH",
     "MIN_TORCH",
+    "compile_after_s",
     "compile_mode",
     "fused",
     "fused_enabled",
@@ -74,6 +78,7 @@ COMPILE_AFTER_S = 60.0
 
 _failed = False
 _work_s = 0.0
+_after_s: float | None = None  # compile_after_s(), once read
 
 
 def note_work(seconds: float) -> None:
@@ -92,6 +97,22 @@ def compile_mode() -> str:
     if v == "1":
         return "on"
     raise ValueError(f"SIMSIM_COMPILE = {v!r}: allowed values are 0, 1 or auto (or unset)")
+
+
+def compile_after_s() -> float:
+    """Seconds of simulator work before a process compiles by default: ``SIMSIM_COMPILE_AFTER_S``
+    (a number ≥ 0) or, unset, :data:`COMPILE_AFTER_S`.  :func:`fused_enabled` reads it once
+    per process (reading the environment costs ~1 µs, and the gate runs every millisecond)."""
+    v = os.environ.get("SIMSIM_COMPILE_AFTER_S", "").strip()
+    if not v:
+        return COMPILE_AFTER_S
+    try:
+        seconds = float(v)
+    except ValueError:
+        seconds = math.nan
+    if not (0.0 <= seconds < math.inf):
+        raise ValueError(f"SIMSIM_COMPILE_AFTER_S = {v!r}: must be a number of seconds >= 0")
+    return seconds
 
 
 #: The oldest torch whose inductor is known to keep the eager bits on the CPU (the locked
@@ -117,7 +138,10 @@ def fused_enabled(x: torch.Tensor) -> bool:
         return False
     if mode == "on":
         return True
-    return x.ndim > 0 and x.shape[0] >= COMPILE_MIN_BATCH and _work_s >= COMPILE_AFTER_S
+    global _after_s
+    if _after_s is None:
+        _after_s = compile_after_s()
+    return x.ndim > 0 and x.shape[0] >= COMPILE_MIN_BATCH and _work_s >= _after_s
 
 
 def _same_bits(a, b) -> bool:

@@ -231,6 +231,14 @@ class ObsNoise:
             self._gens[name] = streams(self.seed, f"{self.prefix}.{name}", self.obs_ids)
         return self._gens[name]
 
+    def _fills(self, name: str) -> list:
+        """The generators' bound ``standard_normal`` methods (the per-call lookups cost ~0.1
+        µs of the ~0.8 µs a call costs, and the surrogate makes ~80 000 calls a batch)."""
+        key = ("fill", name)
+        if key not in self._gens:
+            self._gens[key] = [g.standard_normal for g in self._streams(name)]
+        return self._gens[key]
+
     def acquisition(self) -> np.ndarray:
         """Standard normals ``[B, 3]`` of the fringe-acquisition offsets (one lock each)."""
         return np.stack(
@@ -240,8 +248,8 @@ class ObsNoise:
     def draw(self, name: str, shape: tuple[int, ...]) -> torch.Tensor:
         """The next ``shape`` normals of every observation, ``[B, *shape]``."""
         out = np.empty((len(self.obs_ids), *shape))
-        for b, g in enumerate(self._streams(name)):
-            g.standard_normal(out=out[b])
+        for fill, row in zip(self._fills(name), list(out), strict=True):  # rows' views at once
+            fill(out=row)
         return torch.from_numpy(out).to(self.device)
 
     def draw_ragged(self, name: str, counts: np.ndarray, shape: tuple[int, ...]) -> torch.Tensor:

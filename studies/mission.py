@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import functools
 import json
+import os
 import time
 from pathlib import Path
 
@@ -36,9 +37,9 @@ from fullsim.mission.io import (
     write_text_atomic,
 )
 from fullsim.mission.schedule import SCHEDULE_FILES, read_schedule, schedule_digest
-from studies.runner import TaskSpec, collect, run_lock, run_tasks
+from studies.runner import TaskSpec, cluster_size, collect, run_lock, run_tasks
 
-__all__ = ["parse_tiles", "run_mission", "mission_task", "tile_starts", "FIDELITIES"]
+__all__ = ["parse_tiles", "run_mission", "mission_task", "tile_starts", "worker_env", "FIDELITIES"]
 
 FIDELITIES = ("full", "fast")
 
@@ -150,6 +151,44 @@ def default_batch(fidelity: str, device: str = "cpu") -> int:
     """The batch a run uses when none is given (:data:`DEFAULT_BATCH`)."""
     kind = "cuda" if str(device).startswith("cuda") else "cpu"
     return DEFAULT_BATCH.get((fidelity, kind), 512)
+
+
+#: Rough eager cost of one observation-step on one core of the 2-core development machine, s
+#: (the surrogate ~1.5 µs per τ step at batch 512 and τ = 10 ms, the full simulator ~20 µs per
+#: ms; benchmarks/README.md).  Used only to decide when the workers compile (no result
+#: depends on it).
+EAGER_S_PER_OBS_STEP = {"fast": 1.5e-6, "full": 2.0e-5}
+
+#: Estimated work per worker from which a run's workers compile from their first batch
+#: instead of after ``fullsim.compiled.COMPILE_AFTER_S`` (60 s) of eager work, s.  Compiling
+#: costs ~15-25 s and the fused kernels run ~1.2-1.3x faster, so a worker that goes on for
+#: minutes gains the ~15 s of its first minute; the margin covers the estimate's ~2x spread
+#: between machines.
+COMPILE_AT_ONCE_S = 180.0
+
+
+def worker_env(cfg: Config, fidelity: str, device: str, n_obs: int, n_tasks: int, batch: int,
+               n_workers: int | None) -> dict[str, str]:  # fmt: skip
+    """Environment for a mission run's embedded workers: ``SIMSIM_COMPILE_AFTER_S=0`` when
+    each worker is estimated to work for at least :data:`COMPILE_AT_ONCE_S` on CPU batches the
+    default compiles (``fullsim.compiled.COMPILE_MIN_BATCH``), unless the user set the
+    variable; otherwise nothing."""
+    from fullsim.compiled import COMPILE_MIN_BATCH
+
+    if str(device) != "cpu" or batch < COMPILE_MIN_BATCH or n_tasks < 1 or n_workers == 0:
+        return {}
+    if "SIMSIM_COMPILE_AFTER_S" in os.environ:
+        return {}  # the user's own setting reaches the workers as it is
+    if fidelity == "fast":
+        from fastsim.run import fast_steps
+
+        _, lead, integ = fast_steps(cfg)
+        steps = lead + integ
+    else:
+        steps = cfg.instrument.lead_in_ms + int(round(cfg.schedule.integration_s * 1000.0))
+    w, _ = cluster_size(n_workers, 1, n_tasks=n_tasks)
+    per_worker_s = n_obs * steps * EAGER_S_PER_OBS_STEP[fidelity] / max(w, 1)
+    return {"SIMSIM_COMPILE_AFTER_S": "0"} if per_worker_s >= COMPILE_AT_ONCE_S else {}
 
 
 def run_mission(
@@ -272,6 +311,10 @@ def _run_locked(cfg, seed, fidelity, sdir, obs_t, digest, sel, out, device, batc
             "model_version": MODEL_VERSION,
             "device": device,
         }
+        # An execution setting (when the workers compile), not in the fingerprint.
+        env = None
+        if scheduler is None:
+            env = worker_env(cfg, fidelity, device, len(sel), len(tasks), batch, n_workers)
         result = run_tasks(
             out / "run",
             tasks,
@@ -287,6 +330,7 @@ def _run_locked(cfg, seed, fidelity, sdir, obs_t, digest, sel, out, device, batc
             progress=progress,
             desc=f"{fidelity}sim batches",
             overwrite=overwrite,
+            worker_env=env,
         )
         delays = collect(out / "run")
         n_skipped, n_workers_used, threads = (

@@ -557,6 +557,7 @@ def open_client(
     n_tasks: int | None = None,
     scratch_dir: str | Path | None = None,
     http_endpoints: bool = False,
+    worker_env: Mapping[str, str] | None = None,
 ) -> Iterator[tuple[Any, int, int]]:
     """A Dask client with the thread limits installed on its workers.
 
@@ -579,6 +580,9 @@ def open_client(
     http_endpoints : bool
         Serve the scheduler's and workers' HTTP routes (dashboard pages, ``/metrics``,
         ``/proxy``...) on loopback; off by default: they are unauthenticated.
+    worker_env : mapping, optional
+        Environment variables for the embedded workers' processes, besides the thread limits
+        (ignored for an existing cluster, whose processes are already running).
 
     Yields
     ------
@@ -588,8 +592,9 @@ def open_client(
     from distributed import Client
 
     if scheduler is None:
-        with _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir,
-                               http_endpoints) as (cluster, security, w, t):  # fmt: skip
+        with _embedded_cluster(
+            n_workers, threads_per_worker, n_tasks, scratch_dir, http_endpoints, worker_env
+        ) as (cluster, security, w, t):
             client = Client(cluster, security=security, set_as_default=False)
             try:
                 client.register_plugin(ThreadLimits(t))
@@ -616,7 +621,9 @@ def open_client(
 
 
 @contextlib.contextmanager
-def _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir, http_endpoints):
+def _embedded_cluster(
+    n_workers, threads_per_worker, n_tasks, scratch_dir, http_endpoints, worker_env=None
+):
     """The embedded loopback ``LocalCluster`` with TLS and its scratch folder; closed at exit."""
     import shutil
     import tempfile
@@ -627,6 +634,7 @@ def _embedded_cluster(n_workers, threads_per_worker, n_tasks, scratch_dir, http_
 
     w, t = cluster_size(n_workers, threads_per_worker, n_tasks=n_tasks)
     env = dict(dask.config.get("distributed.nanny.pre-spawn-environ"))
+    env.update({str(k): str(v) for k, v in (worker_env or {}).items()})
     env.update({var: t for var in THREAD_ENV_VARS})
     # Not exported at all for our own workers: glibc then keeps its dynamic thresholds
     # (the plugin also resets them, for clusters started by others).
@@ -845,6 +853,7 @@ def run_tasks(
     progress: bool = True,
     desc: str = "tasks",
     manifest_interval_s: float = 1.0,
+    worker_env: Mapping[str, str] | None = None,
 ) -> RunResult:
     """Run every task not yet finished in ``run_dir``, writing one Parquet part per task.
 
@@ -883,6 +892,9 @@ def run_tasks(
         rewrite is slow: at least :data:`REWRITE_SPACING` times its duration); the manifest is
         always written when the run ends or stops.  Parts finished but not yet recorded when
         the driver is killed are redone.
+    worker_env : mapping, optional
+        Environment variables for the embedded cluster's worker processes (execution
+        settings such as ``SIMSIM_COMPILE_AFTER_S``; never anything that changes results).
 
     Returns
     -------
@@ -943,7 +955,7 @@ def run_tasks(
                     else:
                         w_used, t_used = _run_on_dask(
                             todo, func, payload_base, scheduler, n_workers, threads_per_worker,
-                            recorder.record, bar, desc,
+                            recorder.record, bar, desc, worker_env,
                         )  # fmt: skip
             finally:
                 # Whatever stopped the loop (a failed task, Ctrl-C), finished parts stay recorded.
@@ -1091,13 +1103,14 @@ def _run_in_process(todo, func, payload_base, threads_per_worker, record, bar) -
 
 
 def _run_on_dask(
-    todo, func, payload_base, scheduler, n_workers, threads_per_worker, record, bar, desc
-) -> tuple[int, int]:
+    todo, func, payload_base, scheduler, n_workers, threads_per_worker, record, bar, desc,
+    worker_env=None,
+) -> tuple[int, int]:  # fmt: skip
     from distributed import as_completed
 
     with open_client(
         scheduler, n_workers=n_workers, threads_per_worker=threads_per_worker, n_tasks=len(todo),
-        scratch_dir=payload_base["run_dir"],
+        scratch_dir=payload_base["run_dir"], worker_env=worker_env,
     ) as (client, w, t):  # fmt: skip
         run_tag = uuid.uuid4().hex[:12]
         n = len(todo)

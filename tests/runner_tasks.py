@@ -149,6 +149,7 @@ def thread_report(task: TaskSpec) -> pd.DataFrame:
             "omp_num_threads": [env["OMP_NUM_THREADS"]],
             "mkl_num_threads": [env["MKL_NUM_THREADS"]],
             "omp_num_threads_at_start": [initial.get("OMP_NUM_THREADS", "")],
+            "compile_after_s_at_start": [initial.get("SIMSIM_COMPILE_AFTER_S", "")],
         }
     )
 

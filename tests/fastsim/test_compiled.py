@@ -209,6 +209,8 @@ def test_a_fused_full_simulator_batch_gives_the_eager_bits(
 
 def test_the_default_waits_for_a_long_lived_process(monkeypatch):
     monkeypatch.delenv("SIMSIM_COMPILE", raising=False)
+    monkeypatch.delenv("SIMSIM_COMPILE_AFTER_S", raising=False)
+    monkeypatch.setattr(compiled, "_after_s", None)
     monkeypatch.setattr(compiled, "_work_s", 0.0)
     big, small = torch.zeros(compiled.COMPILE_MIN_BATCH), torch.zeros(3)
     assert not compiled.fused_enabled(big)
@@ -307,3 +309,26 @@ def test_a_compilation_that_changes_a_bit_is_not_used(monkeypatch, caplog):
         assert torch.equal(f(x), 2.0 * x + 1.0)
     assert "does not give the eager bits" in caplog.text
     assert compiled._failed and torch.equal(f(x + 1.0), 2.0 * (x + 1.0) + 1.0)
+
+
+def test_the_wait_is_set_by_the_environment(monkeypatch):
+    """SIMSIM_COMPILE_AFTER_S = 0 (what a long mission run gives its workers) compiles from the
+    first batch; the value is read once per process; a bad one is refused by name."""
+    monkeypatch.delenv("SIMSIM_COMPILE", raising=False)
+    monkeypatch.setattr(compiled, "_work_s", 0.0)
+    big = torch.zeros(compiled.COMPILE_MIN_BATCH)
+    monkeypatch.setenv("SIMSIM_COMPILE_AFTER_S", "0")
+    monkeypatch.setattr(compiled, "_after_s", None)
+    assert compiled.fused_enabled(big)
+    assert not compiled.fused_enabled(torch.zeros(compiled.COMPILE_MIN_BATCH - 1))
+    monkeypatch.setenv("SIMSIM_COMPILE_AFTER_S", "30")
+    assert compiled.fused_enabled(big)  # read once: the process keeps its first value
+    monkeypatch.setattr(compiled, "_after_s", None)
+    assert not compiled.fused_enabled(big)
+    compiled.note_work(30.0)
+    assert compiled.fused_enabled(big)
+    for bad in ("-1", "soon", "inf", "nan"):
+        monkeypatch.setenv("SIMSIM_COMPILE_AFTER_S", bad)
+        monkeypatch.setattr(compiled, "_after_s", None)
+        with pytest.raises(ValueError, match="SIMSIM_COMPILE_AFTER_S.*seconds >= 0"):
+            compiled.fused_enabled(big)

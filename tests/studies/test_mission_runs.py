@@ -156,3 +156,27 @@ def test_gridfit_leaves_no_file_of_an_earlier_fit(tmp_path):
     assert not (out / "delays_synthetic.parquet").exists()
     assert not (out / "tiles_true.parquet").exists()
     assert (out / "catalog_estimated.parquet").is_file()
+
+
+def test_long_runs_let_their_workers_compile_from_the_first_batch(monkeypatch):
+    """The workers of a run estimated at minutes of work per worker compile at once; a short
+    run, small batches, another device, in-process runs or the user's own setting leave the
+    default alone.  The arithmetic: the nominal τ = 10 ms campaign (345 029 observations of
+    3005 steps) is ~780 s per worker of two at 1.5 µs per step, a twentieth of it ~39 s."""
+    from fullsim.mission.config import load_config
+    from studies.mission import COMPILE_AT_ONCE_S, EAGER_S_PER_OBS_STEP, worker_env
+
+    monkeypatch.delenv("SIMSIM_COMPILE_AFTER_S", raising=False)
+    cfg = load_config(ROOT / "configs" / "nominal.toml")
+    n_obs, steps = 345_029, 3005
+    assert n_obs * steps * EAGER_S_PER_OBS_STEP["fast"] / 2 > COMPILE_AT_ONCE_S
+    at_once = {"SIMSIM_COMPILE_AFTER_S": "0"}
+    assert worker_env(cfg, "fast", "cpu", n_obs, 674, 512, 2) == at_once
+    assert worker_env(cfg, "fast", "cpu", n_obs // 20, 34, 512, 2) == {}
+    assert worker_env(cfg, "fast", "cpu", n_obs, 5392, 64, 2) == {}  # batches that stay eager
+    assert worker_env(cfg, "fast", "cuda", n_obs, 85, 4096, 2) == {}
+    assert worker_env(cfg, "fast", "cpu", n_obs, 674, 512, 0) == {}
+    # One full-simulator task of 512 observations is ~300 s of eager work.
+    assert worker_env(cfg, "full", "cpu", 512, 1, 512, None) == at_once
+    monkeypatch.setenv("SIMSIM_COMPILE_AFTER_S", "120")
+    assert worker_env(cfg, "fast", "cpu", n_obs, 674, 512, 2) == {}

@@ -459,8 +459,11 @@ def test_embedded_cluster_is_loopback_only_without_dashboard(tmp_path, reference
 
 
 @pytest.mark.skipif(usable_cores() < 2, reason="needs 2 cores for a 2-thread worker")
-def test_run_tasks_cluster_sets_threads_per_worker(tmp_path):
+def test_run_tasks_cluster_sets_threads_per_worker(tmp_path, monkeypatch):
+    """The thread limits (and a caller's worker_env) reach the workers' processes from their
+    start, and leave this process's environment as it was."""
     omp_before = os.environ.get("OMP_NUM_THREADS")
+    monkeypatch.delenv("SIMSIM_COMPILE_AFTER_S", raising=False)
     result = _run(
         tmp_path / "threads",
         [TaskSpec(i, "test.threads") for i in range(2)],
@@ -468,6 +471,7 @@ def test_run_tasks_cluster_sets_threads_per_worker(tmp_path):
         scheduler=None,
         n_workers=1,
         threads_per_worker=2,
+        worker_env={"SIMSIM_COMPILE_AFTER_S": "0"},
     )
     assert (result.n_workers, result.threads_per_worker) == (1, 2)
     assert result.n_workers * result.threads_per_worker <= usable_cores()
@@ -476,7 +480,9 @@ def test_run_tasks_cluster_sets_threads_per_worker(tmp_path):
     assert (report["omp_num_threads"] == "2").all()
     assert (report["mkl_num_threads"] == "2").all()
     assert (report["omp_num_threads_at_start"] == "2").all()
+    assert (report["compile_after_s_at_start"] == "0").all()
     assert os.environ.get("OMP_NUM_THREADS") == omp_before
+    assert "SIMSIM_COMPILE_AFTER_S" not in os.environ
 
 
 def _control_faults(trim_threshold: str | None) -> float:
