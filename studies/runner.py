@@ -41,7 +41,8 @@ Contract and choices (the lead copies these into docs/model.md)
 - *No pickle on read.*  Manifests are JSON and parts Parquet; Dask pickles functions only to ship
   tasks.
 - *Execution.*  ``scheduler=None``: an embedded ``distributed.LocalCluster`` with worker processes,
-  listening on 127.0.0.1 only, no dashboard, its HTTP endpoint on a random loopback port;
+  listening on 127.0.0.1 only, no dashboard, its HTTP endpoint on a random loopback port, its
+  event loops' periodic housekeeping slowed (:data:`QUIET_CLUSTER`: the tasks get the cores);
   ``"synchronous"`` or ``n_workers=0``: in-process, in task order (tests, debugging, profiling);
   an address ``"tcp://host:port"`` or a ``distributed.Client``: an existing cluster.
 - *Threads.*  In the embedded cluster each worker process runs one task at a time (one Dask
@@ -620,6 +621,21 @@ def open_client(
         client.close()
 
 
+#: Dask settings of the embedded cluster that keep its event loops from taking CPU from the
+#: tasks on a machine with no spare core: the loop-health tick every 1 s (default 20 ms), the
+#: system monitor's psutil sampling every 10 s without the disk counters (default 0.5 s; it
+#: feeds only dashboards), the memory thresholds checked every 1 s (default 0.1 s; a worker
+#: past its limit is paused or restarted that much later).  Measured on the 2-core machine
+#: during a surrogate campaign, over 20 s: the driver's loop thread 1.08 → 0.24 s of CPU, each
+#: worker's 0.4 → 0.1 s, and the simulation threads 19.1–19.5 → 20.0 s (~4 % more work done).
+QUIET_CLUSTER: dict[str, Any] = {
+    "distributed.admin.tick.interval": "1s",
+    "distributed.admin.system-monitor.interval": "10s",
+    "distributed.admin.system-monitor.disk": False,
+    "distributed.worker.memory.monitor-interval": "1s",
+}
+
+
 @contextlib.contextmanager
 def _embedded_cluster(
     n_workers, threads_per_worker, n_tasks, scratch_dir, http_endpoints, worker_env=None
@@ -665,6 +681,7 @@ def _embedded_cluster(
             "distributed.nanny.pre-spawn-environ": env,
             "distributed.worker.profile.enabled": False,
             "temporary-directory": scratch,
+            **QUIET_CLUSTER,
         }
         if not http_endpoints:
             settings.update({"distributed.scheduler.http.routes": [],

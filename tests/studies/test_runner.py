@@ -426,6 +426,11 @@ def test_embedded_cluster_is_loopback_only_without_dashboard(tmp_path, reference
         assert info["address"].startswith("tls://127.0.0.1:")
         assert sorted(ws["nthreads"] for ws in info["workers"].values()) == [1] * n_workers
         assert all(a.startswith("tls://127.0.0.1:") for a in info["workers"])
+        # The quiet housekeeping reaches the worker processes (not only this one's config).
+        import dask
+
+        for key, value in runner.QUIET_CLUSTER.items():
+            assert set(client.run(dask.config.get, key).values()) == {value}, key
         pids = [os.getpid(), *client.run(os.getpid).values()]
         addrs = [a for pid in pids for a in _listening(pid)]
         assert addrs and {a.ip for a in addrs} == {"127.0.0.1"}
