@@ -113,8 +113,11 @@ def _chunk(su, gen, proc, j0: int, z: dict, walk, white, sig_wl, scale: float, c
 
 
 #: Steps whose normals are drawn together, in ms of simulated time (rounded to whole chunks):
-#: each stream continues across draws, so this changes no number, only how many calls are
-#: made (~0.8 µs each, five streams per observation) against the size of the block in memory.
+#: each stream continues across draws, so the normals are the same for any value, and fewer
+#: calls (~0.8 µs each, five streams per observation) trade against a larger block in memory.
+#: But the chunks' slices of the block then have other strides, and MKL's products are not
+#: layout-blind to the last bit (a whole observation drawn at once moved one closure_max_m by
+#: 5e-26 m on the nominal schedule): changing it needs the model-hash test and a version bump.
 DRAW_BLOCK_MS = 1000
 
 #: Knot intervals of a chunk up to which its walks ride in the mapped product (2n more columns);
@@ -285,7 +288,7 @@ def simulate_batch_fast(
     # accuracy).
     knot = max(1, WALK_KNOT_MS // tau)
     chunk = knot * max(1, CHUNK_STEPS // knot)
-    # Each stream continues across draws, so the block length changes no number.
+    # Each stream continues across draws: the block length changes no normal (DRAW_BLOCK_MS).
     per_block = chunk * max(1, DRAW_BLOCK_MS // (chunk * tau))
     nz = su.noise
     gen = BlockGen(su.static, n_steps, su.geometry)
