@@ -34,8 +34,8 @@ and the fused surrogate runs ~1.2× faster at τ = 10 ms: it pays only in long-l
 So by default (``SIMSIM_COMPILE`` unset) a process compiles, for its batches of at least
 :data:`COMPILE_MIN_BATCH` observations, once it has spent :data:`COMPILE_AFTER_S` seconds in
 the simulators (the surrogate counts whole batches, the full simulator every 100 ms block):
-the runner's workers compile early in a campaign, a full-simulator batch after its first
-minute, a short study never.  ``SIMSIM_COMPILE_AFTER_S`` sets those seconds (a mission run
+a study's workers after their first minute, a full-simulator batch after its first minute,
+a short study never.  ``SIMSIM_COMPILE_AFTER_S`` sets those seconds (a mission run
 sets it to 0 for its own workers when it estimates that each will work for minutes).
 ``SIMSIM_COMPILE=0`` turns compilation off, ``SIMSIM_COMPILE=1`` compiles from the first call
 (the tests).  If compilation fails (no C++ compiler, an unsupported Python), the process falls

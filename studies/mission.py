@@ -172,7 +172,8 @@ def worker_env(cfg: Config, fidelity: str, device: str, n_obs: int, n_tasks: int
     """Environment for a mission run's embedded workers: ``SIMSIM_COMPILE_AFTER_S=0`` when
     each worker is estimated to work for at least :data:`COMPILE_AT_ONCE_S` on CPU batches the
     default compiles (``fullsim.compiled.COMPILE_MIN_BATCH``), unless the user set the
-    variable; otherwise nothing."""
+    variable; otherwise nothing.  The estimate counts every observation of the run, also those
+    whose parts a resumed run reuses (a short resume may then compile at once: ~15-25 s)."""
     from fullsim.compiled import COMPILE_MIN_BATCH
 
     if str(device) != "cpu" or batch < COMPILE_MIN_BATCH or n_tasks < 1 or n_workers == 0:
