@@ -12,15 +12,16 @@ Method:
 2. Each iteration linearises the model, whitens it, and eliminates each tile's parameters by
    projecting its rows on the orthogonal complement of its tile columns (batched QR over all
    tiles, padded to the largest tile): the reduced normal matrix is Σ_t Aᵀ(I − P_t)A.
-3. The reduced star system is block-tridiagonal in breadth-first levels of the co-observation
-   graph (:mod:`gridfit.blocks`) and is factorised exactly by blocks.  Inside a block the
-   stars coupled to the next block come last, so the leading columns of each sub-diagonal
-   block are zero and the factorisation skips them.
+3. The reduced star system is sparse: two stars are coupled only if a tile observed both.
+   The stars are put in a nested-dissection order of that co-observation graph (separating
+   rings of stars last, leaves of ~50 stars first) and the matrix is factorised exactly by a
+   supernodal (multifrontal) Cholesky (:mod:`gridfit.supernodal`).
 4. The six-fold gauge freedom (a rigid rotation of the frame and a uniform spin) is fixed by
    six hard constraints of no net rotation and no net spin relative to the a-priori catalog,
    solved exactly as a bordered (Lagrange) system.  The matrix factorised is N + G_E G_Eᵀ with
-   G_E the six gauge modes restricted to the first block's stars: it is positive definite and
-   keeps the block structure, and six further border unknowns make the result exact.
+   G_E the six gauge modes restricted to the patch's stars: it is positive definite and
+   keeps the factor's structure (the patch is one supernode's stars, their diagonal block
+   is dense anyway), and six further border unknowns make the result exact.
 5. Tile updates are back-substituted; iterate until the largest update is below the
    tolerance: star angles in µas, proper motions in µas/yr, and each tile's update by the
    largest change it makes in its modelled delays, as an angle over the baseline (δd/L; for
@@ -38,7 +39,7 @@ Method:
    chord step that shrinks the update by less than :data:`CHORD_CONTRACTION` makes the next
    step factorise again (``extra["steps"]`` lists which were which).
 6. Formal errors: the diagonal of the constrained covariance (the inverse of the bordered
-   normal matrix), from the selected inverse of the blocks plus the low-rank border terms;
+   normal matrix), from the selected inverse of the factor plus the low-rank border terms;
    tile errors include their correlation with the stars of the tile.  A converged solution
    factorises once more at its final state and final weights for them (that step, below the
    tolerance, is not applied); one stopped at ``max_iterations`` uses its last factorisation.
@@ -60,13 +61,12 @@ from dataclasses import dataclass, field
 import numpy as np
 import pandas as pd
 from scipy.sparse import coo_matrix
-from scipy.sparse.csgraph import connected_components, shortest_path
+from scipy.sparse.csgraph import connected_components
 from tqdm.auto import tqdm
 
 from fullsim.mission.delayfile import usable_observations, validate_delays
 from fullsim.mission.sky import MAS_RAD, UAS_RAD, catalog_params, east_north, unit_vector
 from gridfit._threads import blas_threads as _blas_threads
-from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
 from gridfit.model import (
     apply_star_update,
     model_and_partials,
@@ -74,6 +74,13 @@ from gridfit.model import (
     orthonormal_axes,
     rotate_axes,
     rotation_angles,
+)
+from gridfit.supernodal import (
+    NotPositiveDefiniteError,
+    SupernodalCholesky,
+    Supernodes,
+    graph_supernodes,
+    nested_dissection,
 )
 
 __all__ = ["GridSolution", "GridFitError", "solve", "gauge_modes", "BASELINE_OPTIONS"]
@@ -247,7 +254,9 @@ class _Network:
     tile_obs: np.ndarray  # [n_obs] internal tile index
     slot_obs: np.ndarray  # [n_obs] position inside its tile
     slots: np.ndarray  # [n_t, n_max] observation index or n_obs (padding)
-    blocks: list  # star index ranges (start, stop) per block
+    node_start: np.ndarray  # [K + 1] stars of each supernode (new numbering)
+    sn: Supernodes  # the factor's structure over the 5 n_s star unknowns
+    patch: tuple  # (start, stop) stars of the gauge patch (one supernode's)
     pair_t: np.ndarray  # pair contributions (tile, i, j) with s_i >= s_j, sorted by uid
     pair_i: np.ndarray
     pair_j: np.ndarray
@@ -255,50 +264,44 @@ class _Network:
     uniq_sa: np.ndarray  # unique star pairs (s_a >= s_b)
     uniq_sb: np.ndarray
     group_starts: np.ndarray  # first contribution of each unique pair
-    targets: list  # per block target: (kind, k, uid array, flat index array [u, 25])
+    targets: list  # per supernode: (k, uid array, flat index array [u, 25]) in its column block
 
 
-def _pseudo_peripheral_levels(adj) -> np.ndarray:
-    """Breadth-first levels from a pseudo-peripheral star (two sweeps)."""
-    d0 = shortest_path(adj, unweighted=True, indices=0, directed=False)
-    root = int(np.argmax(d0))
-    d1 = shortest_path(adj, unweighted=True, indices=root, directed=False)
-    return d1.astype(np.int64)
+#: Stars per nested-dissection leaf.  On the nominal grid (one BLAS thread, AMD EPYC): 25 stars
+#: 7.5 GFLOP per factorisation, 0.39 s factor + 0.75 s selected inverse (more, smaller calls);
+#: 50 stars 7.6 GFLOP, 0.30 + 0.57 s; 100 stars 8.7 GFLOP, 0.28 + 0.61 s; 200 stars 12.7 GFLOP,
+#: 0.38 + 0.82 s.
+LEAF_STARS = 50
+#: Each separator leaves at least this fraction of its set on either side (the narrowest
+#: breadth-first level within the range): wider than an even split, so that a level much
+#: narrower than the middle one can be taken (nominal grid: 7.6 GFLOP at 0.25, 12.8 at 0.35).
+SEPARATOR_BALANCE = 0.25
+#: The gauge patch: the supernode with the most stars, which must have at least this many
+#: (six gauge modes need a few stars spread over the sky to be fixed well).
+MIN_PATCH_STARS = 16
 
 
-def _merge_levels(lev_sizes: np.ndarray, min_block_stars: int) -> np.ndarray:
-    """Block of each breadth-first level: consecutive levels of at least ``min_block_stars``.
+def _node_targets(usa, usb, node_start, sn: Supernodes) -> list:
+    """Where each unique star pair's 5×5 block goes in the supernodes' column blocks.
 
-    Merged levels keep the matrix block tridiagonal; the first block also carries the
-    gauge-fixing patch, which needs a few stars.
+    A pair (s_a ≥ s_b) belongs to the supernode of s_b, row s_a (its own stars, then the stars
+    below it), column s_b: ``(k, pair ids, flat indices [u, 25])`` in the C-order block of
+    shape (5 (s_k + r_k), 5 s_k).
     """
-    block_of_level = np.empty(len(lev_sizes), dtype=np.int64)
-    k, acc = 0, 0
-    for lev, size in enumerate(lev_sizes):
-        if acc >= min_block_stars:
-            k, acc = k + 1, 0
-        block_of_level[lev] = k
-        acc += size
-    if acc < min_block_stars and k > 0:
-        block_of_level[block_of_level == k] = k - 1
-    return block_of_level
-
-
-def _block_targets(ka, kb, usa, usb, bstart, bstop, n_blocks) -> list:
-    """Where each unique star pair's 5×5 block goes: (kind, block, pair ids, flat indices)."""
-    targets = []
     comps = np.arange(5)
-    for k in range(n_blocks):
-        for kind, sel in (("diag", (ka == k) & (kb == k)), ("sub", (ka == k + 1) & (kb == k))):
-            u_idx = np.flatnonzero(sel)
-            if kind == "sub" and k == n_blocks - 1:
-                continue
-            la = usa[u_idx] - (bstart[k + 1] if kind == "sub" else bstart[k])
-            lb = usb[u_idx] - bstart[k]
-            ncols = 5 * (bstop[k] - bstart[k])
-            rows = 5 * la[:, None, None] + comps[None, :, None]
-            cols = 5 * lb[:, None, None] + comps[None, None, :]
-            targets.append((kind, k, u_idx, (rows * ncols + cols).reshape(-1, 25)))
+    node_b = np.searchsorted(node_start, usb, side="right") - 1
+    targets = []
+    for k in range(len(node_start) - 1):
+        u_idx = np.flatnonzero(node_b == k)
+        stars = sn.index[k][::5] // 5  # own stars, then the stars below
+        la = np.searchsorted(stars, usa[u_idx])
+        if np.any(la >= len(stars)) or np.any(stars[np.minimum(la, len(stars) - 1)] != usa[u_idx]):
+            raise AssertionError("a co-observed pair fell outside the factor's structure")
+        lb = usb[u_idx] - node_start[k]
+        ncols = 5 * int(node_start[k + 1] - node_start[k])
+        rows = 5 * la[:, None, None] + comps[None, :, None]
+        cols = 5 * lb[:, None, None] + comps[None, None, :]
+        targets.append((k, u_idx, (rows * ncols + cols).reshape(-1, 25)))
     return targets
 
 
@@ -308,9 +311,8 @@ def _build_network(
     n_s: int,
     n_t: int,
     star_ids: np.ndarray,
-    min_block_stars: int = 16,
 ) -> tuple[_Network, np.ndarray]:
-    """Order the stars by breadth-first levels and precompute the pair structure.
+    """Order the stars by nested dissection and precompute the pair structure.
 
     Returns the network (with stars renumbered) and ``perm`` with ``perm[new] = old``.
     """
@@ -342,21 +344,18 @@ def _build_network(
             f"outside the largest part include {', '.join(str(int(x)) for x in lonely[:8])}. "
             "The grid needs one linked network of overlapping fields"
         )
-    levels = _pseudo_peripheral_levels(adj) if n_s > 1 else np.zeros(1, dtype=np.int64)
-    block_of_level = _merge_levels(np.bincount(levels), min_block_stars)
-    blk_old = block_of_level[levels]
-    # Inside each block, the stars coupled to the next block go last: the columns of the
-    # others are zero in the sub-diagonal block, which the block Cholesky then skips.
-    reaches_next = np.maximum.reduceat(blk_old[adj.indices], adj.indptr[:-1]) > blk_old
-    perm = np.lexsort((np.arange(n_s), levels, reaches_next, blk_old))  # perm[new] = old
+    perm, node_start, parent = nested_dissection(adj, LEAF_STARS, SEPARATOR_BALANCE)
     inv = np.empty(n_s, dtype=np.int64)
     inv[perm] = np.arange(n_s)
     star_obs = inv[star_obs0]
-    blk = blk_old[perm]
-    n_blocks = int(blk.max()) + 1
-    bstart = np.searchsorted(blk, np.arange(n_blocks))
-    bstop = np.searchsorted(blk, np.arange(n_blocks), side="right")
-    blocks = [(int(bstart[k]), int(bstop[k])) for k in range(n_blocks)]
+    sn = graph_supernodes(adj, perm, node_start, parent, width=5)
+    n_node = np.diff(node_start)
+    k_patch = int(len(n_node) - 1 - np.argmax(n_node[::-1]))  # most stars; the latest if tied
+    if n_node[k_patch] < min(MIN_PATCH_STARS, n_s):
+        raise GridFitError(
+            f"the observation network has no group of {MIN_PATCH_STARS} stars to fix the gauge "
+            f"on (largest supernode {int(n_node[k_patch])} stars)"
+        )
 
     # Pair contributions (t, i, j) with s_i >= s_j inside each tile.
     si = np.where(valid, np.append(star_obs, -1)[slots], -1)
@@ -375,10 +374,7 @@ def _build_network(
     uid = np.cumsum(new_pair) - 1
     uniq = key[group_starts]
     usa, usb = uniq // n_s, uniq % n_s
-    ka, kb = blk[usa], blk[usb]
-    if np.any((ka - kb > 1) | (ka < kb)):
-        raise AssertionError("breadth-first ordering left a coupling outside the tridiagonal")
-    targets = _block_targets(ka, kb, usa, usb, bstart, bstop, n_blocks)
+    targets = _node_targets(usa, usb, node_start, sn)
     net = _Network(
         n_s=n_s,
         n_t=n_t,
@@ -387,7 +383,9 @@ def _build_network(
         tile_obs=tile_obs,
         slot_obs=slot_obs,
         slots=slots,
-        blocks=blocks,
+        node_start=node_start,
+        sn=sn,
+        patch=(int(node_start[k_patch]), int(node_start[k_patch + 1])),
         pair_t=pt,
         pair_i=pi,
         pair_j=pj,
@@ -550,7 +548,7 @@ class _Problem:
     p_ap: np.ndarray  # [n_s, 5] a-priori parameters
     cos_ap: np.ndarray  # [n_s]
     axes0: tuple  # scheduled tile axes (x, y, z), each [n_t, 3]
-    patch: np.ndarray  # [5 n_s] bool: parameters of the first block (gauge patch)
+    patch: np.ndarray  # [5 n_s] bool: parameters of the gauge patch's stars (one supernode)
     chunk_pairs: int
     progress: bool
 
@@ -590,10 +588,10 @@ class _Factorised:
     it contracts well, and the formal errors and diagnostics read the last one.
     """
 
-    fac: BlockTridiagonalCholesky  # Cholesky of N + G_E G_Eᵀ
+    fac: SupernodalCholesky  # Cholesky of N + G_E G_Eᵀ
     lin: _Linear  # the linearisation N was assembled from
     scale_cols: np.ndarray  # [6] column scale of the gauge modes (rad⁻¹ or yr/rad)
-    GE: np.ndarray  # [5 n_s, 6] the scaled gauge modes on the patch, added to block 0
+    GE: np.ndarray  # [5 n_s, 6] the scaled gauge modes on the patch (one supernode's stars)
     w_obs: np.ndarray  # [n_obs] the weights N was assembled with (1/m)
     border: dict  # the bordered system of the step that made it (formal errors, diagnostics)
     pairs: np.ndarray  # [n_u, 25] the 5×5 blocks of N per co-observed star pair (diagnostics)
@@ -821,7 +819,7 @@ def _prepare(
     length0 = np.linalg.norm(b_tile, axis=1)
     p_ap = catalog_params(catalog.set_index("star_id").loc[star_ids].reset_index())
     zb = _tile_boresights(schedule, tile_ids, b_tile, length0, p_ap, net, tile_obs)
-    b0, b1 = net.blocks[0]
+    b0, b1 = net.patch
     patch = np.zeros(5 * n_s, dtype=bool)
     patch[5 * b0 : 5 * b1] = True
     return _Problem(
@@ -968,22 +966,20 @@ def _pair_blocks(pb: _Problem, lin: _Linear) -> np.ndarray:
 
 
 def _assemble(pb: _Problem, lin: _Linear, timings: dict):
-    """Blocks of the reduced matrix, its rhs, the border column of the global length, and the
-    pair blocks (:func:`_pair_blocks`) they were scattered from."""
+    """The supernodes' column blocks of the reduced matrix, its rhs, the border column of the
+    global length, and the pair blocks (:func:`_pair_blocks`) they were scattered from."""
     t0 = time.perf_counter()
     net = pb.net
     b_s, border = _rhs(pb, lin)
     acc = _pair_blocks(pb, lin)
-    sizes = [5 * (s1 - s0) for s0, s1 in net.blocks]
-    diag = [np.zeros((s, s)) for s in sizes]
-    sub = [np.zeros((sizes[k + 1], sizes[k])) for k in range(len(sizes) - 1)]
-    # Only the lower triangle of the diagonal blocks is filled (pairs s_a >= s_b): the block
-    # Cholesky reads no more, so the blocks are not symmetrised.
-    for kind, k, u_idx, flat in net.targets:
-        target = diag[k] if kind == "diag" else sub[k]
-        target.reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
+    sn = net.sn
+    blocks = [np.zeros((len(ix), n_own)) for ix, n_own in zip(sn.index, sn.sizes(), strict=True)]
+    # Only the lower triangle of the diagonal blocks is filled (pairs s_a >= s_b): the
+    # factorisation reads no more, so the blocks are not symmetrised.
+    for k, u_idx, flat in net.targets:
+        blocks[k].reshape(-1)[flat.reshape(-1)] = acc[u_idx].reshape(-1)
     timings["assembly_s"] = timings.get("assembly_s", 0.0) + time.perf_counter() - t0
-    return diag, sub, b_s, border, acc
+    return blocks, b_s, border, acc
 
 
 def _constraints(pb: _Problem, st: _State):
@@ -1007,13 +1003,16 @@ def _constraints(pb: _Problem, st: _State):
     return G.reshape(pb.n_x, 6), -current
 
 
-def _factor(pb: _Problem, diag, sub, GE) -> BlockTridiagonalCholesky:
-    """Cholesky of the reduced matrix with the gauge patch G_E G_Eᵀ added to its first block."""
-    b0, b1 = pb.net.blocks[0]
+def _factor(pb: _Problem, blocks, GE) -> SupernodalCholesky:
+    """Cholesky of the reduced matrix with the gauge patch G_E G_Eᵀ added to the patch's
+    diagonal block."""
+    net = pb.net
+    b0, b1 = net.patch
+    k = int(np.searchsorted(net.node_start, b0, side="right") - 1)
     GE0 = GE[5 * b0 : 5 * b1]
-    diag[0] += GE0 @ GE0.T
+    blocks[k][: 5 * (b1 - b0)] += GE0 @ GE0.T
     try:
-        return BlockTridiagonalCholesky.factor(diag, sub, overwrite=True)
+        return SupernodalCholesky.factor(net.sn, blocks, overwrite=True)
     except NotPositiveDefiniteError as exc:
         s_bad = exc.index // 5
         raise GridFitError(
@@ -1067,15 +1066,16 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised 
     the iteration has the same fixed point; the matrix only sets how fast it gets there.
     """
     if F is None:
-        diag, sub, b_s, border, pairs = _assemble(pb, lin, timings)
-        d_mean = np.array([np.mean(np.diagonal(D).reshape(-1, 5), axis=0) for D in diag])
-        d_scale = np.sqrt(np.mean(d_mean, axis=0))  # per parameter type
+        blocks, b_s, border, pairs = _assemble(pb, lin, timings)
+        # The gauge columns' scale: the mean diagonal of N per parameter type.
+        d_diag = np.concatenate([np.diagonal(B) for B in blocks]).reshape(-1, 5)
+        d_scale = np.sqrt(np.mean(d_diag, axis=0))
         scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
         G, c = _constraints(pb, st)
         GE = np.where(pb.patch[:, None], G * scale_cols, 0.0)
         t0 = time.perf_counter()
-        fac = _factor(pb, diag, sub, GE)
-        del diag, sub
+        fac = _factor(pb, blocks, GE)
+        del blocks
         timings["factor_s"] = timings.get("factor_s", 0.0) + time.perf_counter() - t0
         F = _Factorised(fac, lin, scale_cols, GE, pb.w_obs, {}, pairs)
     else:
@@ -1220,9 +1220,13 @@ def _finish(
     sig_g = np.nan
     if n_tp == 3:
         sig_t[:, 3] = 0.0
+    f_flops, i_flops = net.sn.flops()
     condition: dict = {
-        "n_blocks": len(net.blocks),
-        "max_block_params": int(max(5 * (s1 - s0) for s0, s1 in net.blocks)),
+        "n_supernodes": len(net.sn.parent),
+        "max_supernode_params": int(np.max(net.sn.sizes())),
+        "max_front_params": int(max(len(ix) for ix in net.sn.index)),
+        "factor_gflop": f_flops / 1e9,
+        "selected_inverse_gflop": i_flops / 1e9,
     }
     # No factorisation is kept when neither is asked for and the last step was a poor chord.
     fac, border = (it.F.fac, it.F.border) if it.F is not None else (None, None)
@@ -1294,8 +1298,8 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
     n_s = net.n_s
     ZA, M = bs["ZA"], bs["M"]
     Minv = np.linalg.inv(M)
-    Zd, Zs = fac.selected_inverse()
-    zdiag = np.concatenate([np.diagonal(D) for D in Zd])
+    Z = fac.selected_inverse()
+    zdiag = np.concatenate([np.diagonal(B) for B in Z])
     low = np.einsum("ij,jk,ik->i", ZA, Minv, ZA)
     var_x = zdiag - low
     sig_x = np.sqrt(np.maximum(var_x, 0.0)).reshape(n_s, 5)
@@ -1305,10 +1309,9 @@ def _formal_errors(fac, bs, lin: _Linear, net: _Network, n_tp: int, has_global: 
     # Covariance blocks of the co-observed star pairs.
     n_u = len(net.uniq_sa)
     Cu = np.empty((n_u, 25))
-    for kind, k, u_idx, flat in net.targets:
-        src = Zd[k] if kind == "diag" else Zs[k]
-        Cu[u_idx] = src.reshape(-1)[flat.reshape(-1)].reshape(-1, 25)
-    del Zd, Zs
+    for k, u_idx, flat in net.targets:
+        Cu[u_idx] = Z[k].reshape(-1)[flat.reshape(-1)].reshape(-1, 25)
+    del Z
     ZA5 = ZA.reshape(n_s, 5, -1)
     for u0 in range(0, n_u, 200_000):
         sl = slice(u0, u0 + 200_000)
@@ -1373,7 +1376,7 @@ def _condition(fac, bs, pairs: np.ndarray, G: np.ndarray, net: _Network, n_x: in
     """Condition estimate of the constrained star system and gauge-mode Rayleigh quotients.
 
     Products with N use the sparse matrix of the co-observed pairs' 5×5 blocks (~2 million
-    numbers at the nominal scale), not the block factor (~30 million): each costs a tenth of
+    numbers at the nominal scale), not the factor (~12 million): each costs a tenth of
     the memory traffic.  Products with the constrained inverse solve with the factor.
     """
     from scipy.sparse.linalg import LinearOperator, eigsh

@@ -1,5 +1,4 @@
-"""Grid-fit observation model (model §13): partials by finite differences, rotations by scipy,
-block-tridiagonal algebra against dense numpy."""
+"""Grid-fit observation model (model §13): partials by finite differences, rotations by scipy."""
 
 from __future__ import annotations
 
@@ -8,7 +7,6 @@ import pytest
 from scipy.spatial.transform import Rotation
 
 from fullsim.mission.sky import MAS_RAD, position_of_date, position_partials, unit_vector
-from gridfit.blocks import BlockTridiagonalCholesky, NotPositiveDefiniteError
 from gridfit.model import (
     apply_star_update,
     model_and_partials,
@@ -143,51 +141,3 @@ def test_star_update_moves_the_position_by_the_requested_sky_angle():
     np.testing.assert_allclose(sep, np.hypot(delta[:, 0], delta[:, 1]), rtol=2e-5)
     # Proper motion and parallax updates add directly.
     np.testing.assert_allclose(new[:, 2:], params[:, 2:] + delta[:, 2:])
-
-
-def random_block_tridiagonal(sizes, seed=0):
-    g = np.random.default_rng(seed)
-    n = sum(sizes)
-    off = np.concatenate([[0], np.cumsum(sizes)])
-    A = np.zeros((n, n))
-    for k, b in enumerate(sizes):
-        s = slice(off[k], off[k + 1])
-        X = g.normal(size=(b, b))
-        A[s, s] = X @ X.T
-        if k + 1 < len(sizes):
-            s2 = slice(off[k + 1], off[k + 2])
-            A[s2, s] = 0.3 * g.normal(size=(sizes[k + 1], b))
-            A[s, s2] = A[s2, s].T
-    A += n * np.eye(n) * 0.5
-    diag = [A[off[k] : off[k + 1], off[k] : off[k + 1]].copy() for k in range(len(sizes))]
-    sub = [A[off[k + 1] : off[k + 2], off[k] : off[k + 1]].copy() for k in range(len(sizes) - 1)]
-    return A, diag, sub
-
-
-def test_block_tridiagonal_solve_and_selected_inverse_match_dense():
-    sizes = [3, 7, 12, 5, 9]
-    A, diag, sub = random_block_tridiagonal(sizes, seed=5)
-    fac = BlockTridiagonalCholesky.factor(diag, sub)
-    b = np.random.default_rng(6).normal(size=(A.shape[0], 3))
-    np.testing.assert_allclose(fac.solve(b), np.linalg.solve(A, b), rtol=1e-12, atol=1e-14)
-    np.testing.assert_allclose(fac.solve(b[:, 0]), np.linalg.solve(A, b[:, 0]), rtol=1e-12)
-    Ainv = np.linalg.inv(A)
-    Zd, Zs = fac.selected_inverse()
-    off = fac.offsets
-    for k in range(len(sizes)):
-        np.testing.assert_allclose(
-            Zd[k], Ainv[off[k] : off[k + 1], off[k] : off[k + 1]], atol=1e-14
-        )
-    for k in range(len(sizes) - 1):
-        np.testing.assert_allclose(
-            Zs[k], Ainv[off[k + 1] : off[k + 2], off[k] : off[k + 1]], atol=1e-14
-        )
-    np.testing.assert_allclose(fac.log_det(), np.linalg.slogdet(A)[1], rtol=1e-12)
-
-
-def test_block_tridiagonal_reports_where_positive_definiteness_fails():
-    A, diag, sub = random_block_tridiagonal([4, 4, 4], seed=7)
-    diag[2][1, 1] = -1.0
-    with pytest.raises(NotPositiveDefiniteError) as exc:
-        BlockTridiagonalCholesky.factor(diag, sub)
-    assert 8 <= exc.value.index < 12

@@ -137,8 +137,20 @@ def dense(small):
     return get
 
 
+@pytest.mark.parametrize("dissected", [False, True])
 @pytest.mark.parametrize("option", ["fixed", "global", "per_tile"])
-def test_reduced_solve_matches_dense_full_normal_equations(small, dense, option):
+def test_reduced_solve_matches_dense_full_normal_equations(small, dense, option, dissected,
+                                                           monkeypatch):  # fmt: skip
+    """One step and its formal errors against the dense KKT system.  This network is too
+    tightly linked (30° fields over 150 stars) for the default nested dissection to split it;
+    ``dissected`` makes it (leaves of 10 stars, separators from a tenth of the way in), so
+    the supernodal factor, its extend-adds and the selected inverse across supernodes are the
+    ones compared."""
+    import gridfit.solver as solver
+
+    if dissected:
+        monkeypatch.setattr(solver, "LEAF_STARS", 10)
+        monkeypatch.setattr(solver, "SEPARATOR_BALANCE", 0.1)
     delays, x, C, ids, tiles, n_tp = dense(option)
     sol = solve(
         delays,
@@ -150,6 +162,7 @@ def test_reduced_solve_matches_dense_full_normal_equations(small, dense, option)
         min_obs_per_star=1,
     )
     assert len(sol.excluded_tiles) == 0
+    assert (sol.condition["n_supernodes"] >= 8) == dissected
     n_s = len(ids)
     # One Gauss–Newton step from the a-priori point, in the solver's update variables.
     order = np.searchsorted(ids, sol.star_id)
