@@ -35,6 +35,7 @@ __all__ = [
     "apply_star_update",
     "model_delays",
     "model_and_partials",
+    "observation_trig",
     "TILE_COLUMNS",
 ]
 
@@ -158,6 +159,7 @@ def model_delays(
     x: np.ndarray,
     length_m: np.ndarray,
     offset_m: np.ndarray,
+    trig: dict | None = None,
 ) -> np.ndarray:
     """Model delays ``L x̂·u(t) + C`` (metres), one per observation.
 
@@ -173,8 +175,10 @@ def model_delays(
         Unit baseline direction of each observation's tile.
     length_m, offset_m : ndarray[n]
         Baseline length and delay offset of each observation's tile.
+    trig : dict, optional
+        Precomputed cosines and sines (:func:`observation_trig`).
     """
-    u, _ = _star_partials_along(params_obs, t_s, t_ref_s, None)
+    u, _ = _star_partials_along(params_obs, t_s, t_ref_s, None, trig)
     return length_m * np.einsum("ni,ni->n", x, u) + offset_m
 
 
@@ -187,6 +191,7 @@ def model_and_partials(
     z: np.ndarray,
     length_m: np.ndarray,
     offset_m: np.ndarray,
+    trig: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Model delays and their partials with respect to the star and tile updates.
 
@@ -196,6 +201,9 @@ def model_and_partials(
         As in :func:`model_delays`.
     x, y, z : ndarray[n, 3]
         Current triad of each observation's tile (x̂ the baseline direction).
+    trig : dict, optional
+        The cosines and sines already computed (:func:`observation_trig`): the same numbers,
+        without the per-observation transcendental calls.
 
     Returns
     -------
@@ -213,7 +221,7 @@ def model_and_partials(
     gives the two angle columns.  The star columns are L x̂ᵀ ∂u/∂p from
     :func:`fullsim.mission.sky.position_partials`, the λ column divided by cos β for δλ*.
     """
-    u, A = _star_partials_along(params_obs, t_s, t_ref_s, x)
+    u, A = _star_partials_along(params_obs, t_s, t_ref_s, x, trig)
     xu = np.einsum("ni,ni->n", x, u)
     d = length_m * xu + offset_m
     A *= length_m[:, None]
@@ -225,8 +233,53 @@ def model_and_partials(
     return d, A, T
 
 
+def observation_trig(
+    params: np.ndarray, star_obs: np.ndarray, t_s: np.ndarray, orbit: dict | None = None
+) -> dict:
+    """The cosines and sines :func:`model_and_partials` needs, per observation.
+
+    The star's (cos λ, sin λ, cos β, sin β) are computed once per star and gathered (a star is
+    observed ~100 times), the orbit's (cos φ, sin φ) once per observation time and reused
+    from ``orbit`` (they never change between iterations).  Elementwise the same numbers as
+    computing them per observation.
+
+    Parameters
+    ----------
+    params : ndarray[n_s, 5]
+        Star parameters (rad, rad, rad/yr, rad/yr, rad).
+    star_obs : ndarray[n]
+        Star of each observation.
+    t_s : ndarray[n]
+        Observation times, seconds from mission start.
+    orbit : dict, optional
+        A previous result for the same ``t_s``: its orbit terms are reused.
+
+    Returns
+    -------
+    dict
+        ``cl, sl, cb, sb, r0, r1``, each ndarray[n].
+    """
+    lon, lat = params[:, 0], params[:, 1]
+    out = {
+        "cl": np.cos(lon)[star_obs],
+        "sl": np.sin(lon)[star_obs],
+        "cb": np.cos(lat)[star_obs],
+        "sb": np.sin(lat)[star_obs],
+    }
+    if orbit is None:
+        phase = (2.0 * np.pi / YEAR_S) * np.asarray(t_s, dtype=np.float64)
+        out["r0"], out["r1"] = np.cos(phase), np.sin(phase)
+    else:
+        out["r0"], out["r1"] = orbit["r0"], orbit["r1"]
+    return out
+
+
 def _star_partials_along(
-    params: np.ndarray, t_s: np.ndarray, t_ref_s: float, x: np.ndarray | None
+    params: np.ndarray,
+    t_s: np.ndarray,
+    t_ref_s: float,
+    x: np.ndarray | None,
+    trig: dict | None = None,
 ) -> tuple[np.ndarray, np.ndarray | None]:
     """The position of date and x̂ᵀ ∂u/∂(δλ*, δβ, δμ_λ*, δμ_β, δϖ), one row per observation.
 
@@ -245,6 +298,8 @@ def _star_partials_along(
         Catalog reference epoch, seconds.
     x : ndarray[n, 3] or None
         Unit vector to project on (the tile's baseline direction); None: positions only.
+    trig : dict, optional
+        Precomputed cosines and sines (:func:`observation_trig`).
 
     Returns
     -------
@@ -255,9 +310,13 @@ def _star_partials_along(
         δλ* = δλ cos β; None without ``x``.
     """
     lon, lat, pml, pmb, plx = (np.ascontiguousarray(params[:, i]) for i in range(5))
-    cl, sl, cb, sb = np.cos(lon), np.sin(lon), np.cos(lat), np.sin(lat)
-    phase = (2.0 * np.pi / YEAR_S) * np.asarray(t_s, dtype=np.float64)
-    r0, r1 = np.cos(phase), np.sin(phase)  # orbit_position_au: (cos φ, sin φ, 0)
+    if trig is None:
+        cl, sl, cb, sb = np.cos(lon), np.sin(lon), np.cos(lat), np.sin(lat)
+        phase = (2.0 * np.pi / YEAR_S) * np.asarray(t_s, dtype=np.float64)
+        r0, r1 = np.cos(phase), np.sin(phase)  # orbit_position_au: (cos φ, sin φ, 0)
+    else:
+        cl, sl, cb, sb = trig["cl"], trig["sl"], trig["cb"], trig["sb"]
+        r0, r1 = trig["r0"], trig["r1"]
     dt = (t_s - t_ref_s) / YEAR_S
     u0 = (cb * cl, cb * sl, sb)
     p = (-sl, cl)  # p̂ = (−sin λ, cos λ, 0)

@@ -71,6 +71,7 @@ from gridfit.model import (
     apply_star_update,
     model_and_partials,
     model_delays,
+    observation_trig,
     orthonormal_axes,
     rotate_axes,
     rotation_angles,
@@ -365,7 +366,13 @@ def _build_network(
     pt, pi, pj = np.nonzero(m)
     sa, sb = si[pt, pi], si[pt, pj]
     key = sa * n_s + sb
-    order = np.argsort(key, kind="stable")
+    if n_s <= np.iinfo(np.uint16).max:
+        # The stable order by (s_a, s_b) as two stable radix sorts of 16-bit keys: the same
+        # permutation as a stable sort of ``key``, in ~0.6 of its time.
+        order = np.argsort(sb.astype(np.uint16), kind="stable")
+        order = order[np.argsort(sa[order].astype(np.uint16), kind="stable")]
+    else:
+        order = np.argsort(key, kind="stable")
     pt, pi, pj, key = pt[order], pi[order], pj[order], key[order]
     # The keys are sorted: the unique pairs start where the key changes (np.unique would sort
     # them again).
@@ -549,6 +556,7 @@ class _Problem:
     cos_ap: np.ndarray  # [n_s]
     axes0: tuple  # scheduled tile axes (x, y, z), each [n_t, 3]
     patch: np.ndarray  # [5 n_s] bool: parameters of the gauge patch's stars (one supernode)
+    orbit: dict  # cos φ, sin φ of the orbit phase per observation (model_and_partials's r0, r1)
     chunk_pairs: int
     progress: bool
 
@@ -667,7 +675,10 @@ def _residuals(pb: _Problem, st: _State) -> np.ndarray:
     net = pb.net
     x, y, z, L = _tile_state(pb, st)
     to = net.tile_obs
-    dmod = model_delays(st.params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], L[to], st.offset[to])
+    trig = observation_trig(st.params, net.star_obs, pb.t_obs, pb.orbit)
+    dmod = model_delays(
+        st.params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], L[to], st.offset[to], trig
+    )
     return pb.delay_obs - dmod
 
 
@@ -820,15 +831,17 @@ def _prepare(
     p_ap = catalog_params(catalog.set_index("star_id").loc[star_ids].reset_index())
     zb = _tile_boresights(schedule, tile_ids, b_tile, length0, p_ap, net, tile_obs)
     b0, b1 = net.patch
+    t_obs = d["t_mid_s"].to_numpy(np.float64)
     patch = np.zeros(5 * n_s, dtype=bool)
     patch[5 * b0 : 5 * b1] = True
     return _Problem(
         d=d, t_ref_s=t_ref_s, n_tp=n_tp, has_global=has_global, small=small,
         n_flagged=n_flagged, tile_ids=tile_ids, tile_obs=tile_obs, star_ids=star_ids,
         star_n_obs=star_n_obs0[perm], net=net,
-        t_obs=d["t_mid_s"].to_numpy(np.float64), delay_obs=d["delay_m"].to_numpy(np.float64),
+        t_obs=t_obs, delay_obs=d["delay_m"].to_numpy(np.float64),
         w_obs=1.0 / d["sigma_m"].to_numpy(np.float64), length0=length0, p_ap=p_ap,
         cos_ap=np.cos(p_ap[:, 1]), axes0=orthonormal_axes(b_tile, zb), patch=patch,
+        orbit=observation_trig(p_ap, net.star_obs, t_obs),
         chunk_pairs=chunk_pairs, progress=progress,
     )  # fmt: skip
 
@@ -859,7 +872,7 @@ def _linearise(pb: _Problem, st: _State) -> _Linear:
     """Whitened residuals and partials about the current state, padded per tile."""
     net = pb.net
     x, y, z, L = _tile_state(pb, st)
-    dmod, A, T = _model_rows(st.params, pb.t_obs, pb.t_ref_s, net, x, y, z, L, st.offset)
+    dmod, A, T = _model_rows(st.params, pb, x, y, z, L, st.offset)
     r = (pb.delay_obs - dmod) * pb.w_obs
     A *= pb.w_obs[:, None]
     T *= pb.w_obs[:, None]
@@ -1209,7 +1222,10 @@ def _finish(
     net, n_s, n_t, n_tp, has_global = pb.net, pb.n_s, pb.n_t, pb.n_tp, pb.has_global
     x, y, z, L = _tile_state(pb, st)
     to = net.tile_obs
-    dmod = model_delays(st.params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], L[to], st.offset[to])
+    trig = observation_trig(st.params, net.star_obs, pb.t_obs, pb.orbit)
+    dmod = model_delays(
+        st.params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], L[to], st.offset[to], trig
+    )
     resid = pb.delay_obs - dmod
     chi2 = float(np.sum((resid * pb.w_obs) ** 2))
     n_par = 5 * n_s + n_tp * n_t + (1 if has_global else 0)
@@ -1279,11 +1295,14 @@ def _finish(
     )
 
 
-def _model_rows(params, t_obs, t_ref_s, net: _Network, x, y, z, L, offset):
-    """Model and partials for every observation (tile state gathered per observation)."""
+def _model_rows(params, pb: _Problem, x, y, z, L, offset):
+    """Model and partials for every observation (tile state gathered per observation; the
+    stars' cosines and sines once per star, the orbit's from ``pb``)."""
+    net = pb.net
     to = net.tile_obs
+    trig = observation_trig(params, net.star_obs, pb.t_obs, pb.orbit)
     return model_and_partials(
-        params[net.star_obs], t_obs, t_ref_s, x[to], y[to], z[to], L[to], offset[to]
+        params[net.star_obs], pb.t_obs, pb.t_ref_s, x[to], y[to], z[to], L[to], offset[to], trig
     )
 
 

@@ -85,7 +85,9 @@ def nested_dissection(
     def dissect(vs: np.ndarray) -> int:
         sep = _separator(adj, vs, leaf_size, balance)
         if sep is None:
-            nodes.append([_chain_order(adj, vs), -1])
+            # A leaf's own order does not matter (no supernode below it); a separator's
+            # does: its children's Schur complements land in it.
+            nodes.append([vs, -1])
             return len(nodes) - 1
         rest = vs[~sep]
         sub = adj[rest][:, rest]
