@@ -278,7 +278,8 @@ LEAF_STARS = 50
 #: narrower than the middle one can be taken (nominal grid: 7.6 GFLOP at 0.25, 12.8 at 0.35).
 SEPARATOR_BALANCE = 0.25
 #: The gauge patch: the supernode with the most stars, which must have at least this many
-#: (six gauge modes need a few stars spread over the sky to be fixed well).
+#: (six gauge modes need a few stars spread over the sky to be fixed well; else the leaves are
+#: made larger).
 MIN_PATCH_STARS = 16
 
 
@@ -345,18 +346,21 @@ def _build_network(
             f"outside the largest part include {', '.join(str(int(x)) for x in lonely[:8])}. "
             "The grid needs one linked network of overlapping fields"
         )
-    perm, node_start, parent = nested_dissection(adj, LEAF_STARS, SEPARATOR_BALANCE)
+    # The gauge patch is one supernode's stars, the largest: where no supernode has
+    # MIN_PATCH_STARS (a long, thin network cut into small pieces), the leaves are doubled
+    # until one has (at worst one supernode of every star).
+    leaf = LEAF_STARS
+    while True:
+        perm, node_start, parent = nested_dissection(adj, leaf, SEPARATOR_BALANCE)
+        n_node = np.diff(node_start)
+        if n_node.max() >= min(MIN_PATCH_STARS, n_s):
+            break
+        leaf *= 2
+    k_patch = int(len(n_node) - 1 - np.argmax(n_node[::-1]))  # most stars; the latest if tied
     inv = np.empty(n_s, dtype=np.int64)
     inv[perm] = np.arange(n_s)
     star_obs = inv[star_obs0]
     sn = graph_supernodes(adj, perm, node_start, parent, width=5)
-    n_node = np.diff(node_start)
-    k_patch = int(len(n_node) - 1 - np.argmax(n_node[::-1]))  # most stars; the latest if tied
-    if n_node[k_patch] < min(MIN_PATCH_STARS, n_s):
-        raise GridFitError(
-            f"the observation network has no group of {MIN_PATCH_STARS} stars to fix the gauge "
-            f"on (largest supernode {int(n_node[k_patch])} stars)"
-        )
 
     # Pair contributions (t, i, j) with s_i >= s_j inside each tile.
     si = np.where(valid, np.append(star_obs, -1)[slots], -1)

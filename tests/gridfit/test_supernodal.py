@@ -150,3 +150,26 @@ def test_chord_steps_reach_the_solution_of_newton_steps(small, monkeypatch, exce
     assert chord.excess_noise_m == pytest.approx(newton.excess_noise_m, rel=1e-4)
     if excess_noise:
         assert chord.excess_noise_m > 0.05e-9
+
+
+def test_a_network_cut_too_fine_for_the_gauge_patch_gets_larger_leaves(small, monkeypatch):
+    """Leaves of 2 stars and a patch of at least 100: the order is redone with larger leaves
+    until one supernode has 100 stars, and the solution is the default one's."""
+    delays, _ = synthetic_delays(small.obs_true, small.catalog_true, small.t_ref_s, SIGMA_M, 41)
+    args = (delays, small.catalog_apriori, small.t_ref_s, small.obs_apriori)
+    ref = solve(*args, excess_noise=False)
+    monkeypatch.setattr(solver, "LEAF_STARS", 2)
+    monkeypatch.setattr(solver, "SEPARATOR_BALANCE", 0.1)
+    monkeypatch.setattr(solver, "MIN_PATCH_STARS", 100)
+    calls = []
+    nd = solver.nested_dissection
+    monkeypatch.setattr(
+        solver, "nested_dissection", lambda a, leaf, b: calls.append(leaf) or nd(a, leaf, b)
+    )
+    sol = solve(*args, excess_noise=False)
+    assert len(calls) > 1 and calls == [2 * 2**i for i in range(len(calls))]
+    assert sol.condition["max_supernode_params"] >= 5 * 100
+    dx = sol.params - ref.params
+    dx[:, 0] *= np.cos(ref.params[:, 1])
+    assert np.abs(dx).max() < 1e-3 * solver.UAS_RAD
+    np.testing.assert_allclose(sol.formal_errors, ref.formal_errors, rtol=1e-8)
