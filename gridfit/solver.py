@@ -1385,10 +1385,15 @@ def _tile_pair_sums(Cu: np.ndarray, V: np.ndarray, lin: _Linear, net: _Network, 
     for c0 in range(0, len(net.pair_t), size):
         t, i, j = net.pair_t[c0 : c0 + size], net.pair_i[c0 : c0 + size], net.pair_j[c0 : c0 + size]
         fi, fj = t * net.n_max + i, t * net.n_max + j
-        cu = np.take(c_t, net.pair_uid[c0 : c0 + size], axis=1).reshape(5, 5, -1)
+        cu = np.take(c_t, net.pair_uid[c0 : c0 + size], axis=1).reshape(5, 5, -1)  # C_{s_i s_j}
         y = np.einsum("kln,ln->kn", cu, np.take(a_t, fj, axis=1))  # C a_j
         cij = np.einsum("kn,kn->n", np.take(a_t, fi, axis=1), y)
-        cij *= np.where(i == j, 1.0, 2.0)  # the pairs are i >= j: the others by symmetry
+        # The contributions are the slot pairs with s_i >= s_j: a pair of two stars stands
+        # for both of its orders (×2); slot pairs of one star are listed in both orders
+        # already (a tile may observe a star twice), so they count once.  By star, not by
+        # slot: by slot, a star observed twice in a tile had its cross terms counted twice.
+        uid = net.pair_uid[c0 : c0 + size]
+        cij *= np.where(net.uniq_sa[uid] == net.uniq_sb[uid], 1.0, 2.0)
         vi, vj = np.take(v_t, fi, axis=1), np.take(v_t, fj, axis=1)
         for p in range(n_tp):
             out[:, p] += np.bincount(t, cij * vi[p] * vj[p], minlength=net.n_t)

@@ -51,12 +51,15 @@ def nested_dissection(
     Parameters
     ----------
     adj : scipy.sparse matrix [n, n]
-        Symmetric adjacency (the diagonal is ignored).
+        Adjacency (its pattern is symmetrised: one triangle is enough; the diagonal is
+        ignored).
     leaf_size : int
         Vertex sets of at most this many are not dissected further (dense leaves).
     balance : float
         Each separator is the smallest breadth-first level (from a pseudo-peripheral vertex of
-        the set) that leaves at least this fraction of the set on either side, in (0, 0.5].
+        the set) that leaves at least this fraction of the set on either side, in
+        [0.05, 0.5]: each level of the tree then keeps at most 1 − balance of its set, so the
+        recursion is at most ~log(n) / balance deep (~200 for a million vertices at 0.05).
 
     Returns
     -------
@@ -76,9 +79,9 @@ def nested_dissection(
     after removing a separator may fall into several connected pieces, each dissected on its
     own under the same separator.
     """
-    if not 0.0 < balance <= 0.5:
-        raise ValueError(f"balance = {balance}: must be in (0, 0.5]")
-    adj = adj.tocsr()
+    if not 0.05 <= balance <= 0.5:
+        raise ValueError(f"balance = {balance}: must be in [0.05, 0.5]")
+    adj = _symmetric(adj)
     n = adj.shape[0]
     nodes: list = []  # [vertices (old indices, sorted), parent index or -1], postorder
 
@@ -115,7 +118,7 @@ def graph_supernodes(adj, order, node_start, parent, width: int = 1) -> Supernod
     ----------
     adj : scipy.sparse matrix [n, n]
         The graph (old vertex numbers): unknowns of two vertices are coupled iff they are
-        linked (or the same vertex).
+        linked (or the same vertex); the pattern is symmetrised.
     order, node_start, parent
         A nested-dissection order from :func:`nested_dissection`.
     width : int
@@ -133,7 +136,7 @@ def graph_supernodes(adj, order, node_start, parent, width: int = 1) -> Supernod
     n = len(order)
     inv = np.empty(n, dtype=np.int64)
     inv[order] = np.arange(n)
-    A = adj.tocsr()[order][:, order].tocsr()
+    A = _symmetric(adj)[order][:, order].tocsr()
     K = len(parent)
     sub_first = node_start[:-1].copy()  # first vertex of each supernode's subtree
     for k in range(K):
@@ -146,6 +149,12 @@ def graph_supernodes(adj, order, node_start, parent, width: int = 1) -> Supernod
         later = np.unique(cols[cols >= node_start[k + 1]])
         below.append((width * later[:, None] + comps[None, :]).reshape(-1))
     return Supernodes(width * np.asarray(node_start, dtype=np.int64), parent, below)
+
+
+def _symmetric(adj):
+    """The adjacency with its pattern made symmetric (values are not used), CSR."""
+    a = adj.tocsr()
+    return (a + a.T).tocsr() if (a != a.T).nnz else a
 
 
 def _chain_order(adj, vs: np.ndarray) -> np.ndarray:
@@ -223,15 +232,21 @@ class Supernodes:
     gather: list = field(init=False, repr=False)  # (j0, j1, rows, cols) per ancestor block
 
     def __post_init__(self):
-        self.first = np.asarray(self.first, dtype=np.int64)
-        self.parent = np.asarray(self.parent, dtype=np.int64)
+        self.first = _integers(self.first, "first")
+        self.parent = _integers(self.parent, "parent")
+        self.below = [_integers(b, f"below[{k}]") for k, b in enumerate(self.below)]  # copies
         K = len(self.parent)
         if len(self.first) != K + 1 or len(self.below) != K or np.any(np.diff(self.first) <= 0):
             raise ValueError("first must be K + 1 increasing offsets, with K parents and belows")
+        if self.first[0] != 0:
+            raise ValueError(f"first[0] = {self.first[0]}: the first supernode starts at row 0")
+        if np.any((self.parent >= K) | (self.parent < -1)):
+            raise ValueError(f"parent: every entry must be in [-1, {K - 1}]")
         self.index, self.rel, self.runs, self.gather = [], [], [], []
         for k in range(K):
-            b = np.asarray(self.below[k], dtype=np.int64)
-            self.below[k] = b
+            b = self.below[k]
+            if len(b) and b[-1] >= self.first[-1]:
+                raise ValueError(f"supernode {k}: a row below is past the matrix's {self.n} rows")
             p = int(self.parent[k])
             if len(b) and (p <= k or np.any(np.diff(b) <= 0) or b[0] < self.first[k + 1]):
                 raise ValueError(
@@ -295,6 +310,14 @@ class Supernodes:
         return float(fac.sum()), float(inv.sum())
 
 
+def _integers(a, name: str) -> np.ndarray:
+    """``a`` as a new int64 array; integer-valued input only."""
+    arr = np.array(a, copy=True)
+    if arr.size and not np.issubdtype(arr.dtype, np.integer):
+        raise ValueError(f"{name}: must be integers (got {arr.dtype})")
+    return arr.astype(np.int64).reshape(-1)
+
+
 @dataclass
 class SupernodalCholesky:
     """Cholesky factor ``N = L Lᵀ`` on a supernodal structure.
@@ -344,7 +367,8 @@ class SupernodalCholesky:
             r = len(sn.below[k])
             # The front: this supernode's columns of N, plus the children's Schur complements
             # added on the rows and columns they share (extend-add).  Only lower triangles
-            # are meaningful; the upper ones hold finite leftovers that nothing reads.
+            # are read; the upper ones stay zero below the diagonal block (the Schur
+            # complements are formed on their lower triangles only).
             F = np.zeros((s + r, s + r), order="F")
             F[:, :s] = blocks[k]
             if overwrite:

@@ -194,6 +194,41 @@ def test_reduced_solve_matches_dense_full_normal_equations(small, dense, option,
         assert sol.global_length_sigma_m == pytest.approx(sd[-1], rel=1e-8)
 
 
+def test_a_star_observed_twice_in_a_tile_matches_the_dense_formal_errors(small):
+    """Two dwells on one star in five tiles (a second row, 60 s later, new obs_id): the tile
+    formal errors sum the covariance over the tile's slot pairs, which then include two slots
+    of one star.  Against the dense KKT solution (an independent review found them counted
+    twice there, up to 17 % off)."""
+    import dataclasses
+
+    ob_t = small.obs_true
+    pick = ob_t.groupby("tile_id").head(1).iloc[[3, 50, 100, 150, 200]]["obs_id"].to_numpy()
+    new_id = {int(o): int(ob_t["obs_id"].max()) + 1 + i for i, o in enumerate(np.sort(pick))}
+
+    def twice(tab):
+        extra = tab[tab["obs_id"].isin(pick)].copy()
+        extra["obs_id"] = extra["obs_id"].map(new_id)
+        extra["t_mid_s"] += 60.0
+        return pd.concat([tab, extra]).sort_values(["tile_id", "obs_id"]).reset_index(drop=True)
+
+    sched = dataclasses.replace(small, obs_true=twice(small.obs_true),
+                                obs_apriori=twice(small.obs_apriori))  # fmt: skip
+    delays, _ = synthetic_delays(sched.obs_true, sched.catalog_true, sched.t_ref_s, SIGMA_M, 11)
+    delays = usable(delays, 3)
+    assert int((delays.groupby(["tile_id", "star_id"]).size() > 1).sum()) == 5
+    Aw, rw, H, ids, tiles, n_tp = dense_system(delays, sched)
+    _, C = dense_kkt(Aw, rw, H)
+    sol = solve(delays, sched.catalog_apriori, sched.t_ref_s, sched.obs_apriori,
+                max_iterations=1, min_obs_per_star=1)  # fmt: skip
+    n_s = len(ids)
+    sd = np.sqrt(np.diag(C))
+    order = np.searchsorted(ids, sol.star_id)
+    np.testing.assert_allclose(sol.formal_errors, sd[: 5 * n_s].reshape(n_s, 5)[order], rtol=1e-8)
+    t_order = np.searchsorted(tiles, sol.tile_id)
+    st = sd[5 * n_s : 5 * n_s + n_tp * len(tiles)].reshape(len(tiles), n_tp)[t_order]
+    np.testing.assert_allclose(sol.tile_formal_errors[:, :n_tp], st, rtol=1e-8)
+
+
 def test_reduced_star_matrix_is_the_dense_schur_complement_of_the_tiles(small, dense):
     """The pair blocks the solver assembles (and the diagnostics' sparse N built from them)
     against the dense normal matrix with the tile parameters eliminated by a dense solve."""

@@ -112,6 +112,35 @@ def test_structure_that_is_not_closed_is_refused():
         Supernodes(np.array([0, 2, 4]), np.array([-1, -1]), [np.array([2]), []])
 
 
+def test_bad_structures_and_settings_are_refused_by_name():
+    with pytest.raises(ValueError, match="first"):
+        Supernodes(np.array([1, 2, 4]), np.array([1, -1]), [np.array([2]), []])
+    with pytest.raises(ValueError, match="parent"):
+        Supernodes(np.array([0, 2, 4]), np.array([5, -1]), [[], []])
+    with pytest.raises(ValueError, match="integers"):
+        Supernodes(np.array([0, 2, 4]), np.array([1, -1]), [np.array([2.7]), []])
+    with pytest.raises(ValueError, match="past the matrix"):
+        Supernodes(np.array([0, 2, 4]), np.array([1, -1]), [np.array([2, 4]), []])
+    with pytest.raises(ValueError, match="balance"):
+        nested_dissection(_sky_graph(50, 0.5, seed=1), balance=0.01)
+    below = [np.array([2, 3]), []]
+    Supernodes(np.array([0, 2, 4]), np.array([1, -1]), below)
+    assert isinstance(below[1], list)  # the caller's list is not rewritten
+
+
+def test_one_triangle_of_the_adjacency_gives_the_same_order_and_structure():
+    adj = _sky_graph(300, 0.3, seed=6)
+    order, node_start, parent = nested_dissection(adj, leaf_size=20)
+    upper = sp.triu(adj).tocsr()
+    again = nested_dissection(upper, leaf_size=20)
+    for x, y in zip((order, node_start, parent), again, strict=True):
+        assert np.array_equal(x, y)
+    full = graph_supernodes(adj, order, node_start, parent, width=2)
+    half = graph_supernodes(upper, order, node_start, parent, width=2)
+    for x, y in zip(full.below, half.below, strict=True):
+        assert np.array_equal(x, y)
+
+
 def test_not_positive_definite_names_the_row():
     adj = _sky_graph(200, 0.3, seed=4)
     order, node_start, parent = nested_dissection(adj, leaf_size=20)
