@@ -36,6 +36,7 @@ __all__ = [
     "model_delays",
     "model_and_partials",
     "observation_trig",
+    "orbit_trig",
     "TILE_COLUMNS",
 ]
 
@@ -252,7 +253,7 @@ def observation_trig(
     t_s : ndarray[n]
         Observation times, seconds from mission start.
     orbit : dict, optional
-        A previous result for the same ``t_s``: its orbit terms are reused.
+        :func:`orbit_trig` of the same ``t_s`` (or a previous result): reused.
 
     Returns
     -------
@@ -266,12 +267,15 @@ def observation_trig(
         "cb": np.cos(lat)[star_obs],
         "sb": np.sin(lat)[star_obs],
     }
-    if orbit is None:
-        phase = (2.0 * np.pi / YEAR_S) * np.asarray(t_s, dtype=np.float64)
-        out["r0"], out["r1"] = np.cos(phase), np.sin(phase)
-    else:
-        out["r0"], out["r1"] = orbit["r0"], orbit["r1"]
+    out.update(orbit_trig(t_s) if orbit is None else {"r0": orbit["r0"], "r1": orbit["r1"]})
     return out
+
+
+def orbit_trig(t_s: np.ndarray) -> dict:
+    """(cos φ, sin φ) of the orbit phase at each time (``r0``, ``r1``; ndarray[n] each), as
+    :func:`observation_trig` and the model compute them."""
+    phase = (2.0 * np.pi / YEAR_S) * np.asarray(t_s, dtype=np.float64)
+    return {"r0": np.cos(phase), "r1": np.sin(phase)}
 
 
 def _star_partials_along(

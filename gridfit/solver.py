@@ -72,6 +72,7 @@ from gridfit.model import (
     model_and_partials,
     model_delays,
     observation_trig,
+    orbit_trig,
     orthonormal_axes,
     rotate_axes,
     rotation_angles,
@@ -257,7 +258,7 @@ class _Network:
     slots: np.ndarray  # [n_t, n_max] observation index or n_obs (padding)
     node_start: np.ndarray  # [K + 1] stars of each supernode (new numbering)
     sn: Supernodes  # the factor's structure over the 5 n_s star unknowns
-    patch: tuple  # (start, stop) stars of the gauge patch (one supernode's)
+    patch_node: int  # the supernode whose stars are the gauge patch
     pair_t: np.ndarray  # pair contributions (tile, i, j) with s_i >= s_j, sorted by uid
     pair_i: np.ndarray
     pair_j: np.ndarray
@@ -396,7 +397,7 @@ def _build_network(
         slots=slots,
         node_start=node_start,
         sn=sn,
-        patch=(int(node_start[k_patch]), int(node_start[k_patch + 1])),
+        patch_node=k_patch,
         pair_t=pt,
         pair_i=pi,
         pair_j=pj,
@@ -834,7 +835,7 @@ def _prepare(
     length0 = np.linalg.norm(b_tile, axis=1)
     p_ap = catalog_params(catalog.set_index("star_id").loc[star_ids].reset_index())
     zb = _tile_boresights(schedule, tile_ids, b_tile, length0, p_ap, net, tile_obs)
-    b0, b1 = net.patch
+    b0, b1 = net.node_start[net.patch_node], net.node_start[net.patch_node + 1]
     t_obs = d["t_mid_s"].to_numpy(np.float64)
     patch = np.zeros(5 * n_s, dtype=bool)
     patch[5 * b0 : 5 * b1] = True
@@ -845,7 +846,7 @@ def _prepare(
         t_obs=t_obs, delay_obs=d["delay_m"].to_numpy(np.float64),
         w_obs=1.0 / d["sigma_m"].to_numpy(np.float64), length0=length0, p_ap=p_ap,
         cos_ap=np.cos(p_ap[:, 1]), axes0=orthonormal_axes(b_tile, zb), patch=patch,
-        orbit=observation_trig(p_ap, net.star_obs, t_obs),
+        orbit=orbit_trig(t_obs),
         chunk_pairs=chunk_pairs, progress=progress,
     )  # fmt: skip
 
@@ -1024,10 +1025,9 @@ def _factor(pb: _Problem, blocks, GE) -> SupernodalCholesky:
     """Cholesky of the reduced matrix with the gauge patch G_E G_Eᵀ added to the patch's
     diagonal block."""
     net = pb.net
-    b0, b1 = net.patch
-    k = int(np.searchsorted(net.node_start, b0, side="right") - 1)
-    GE0 = GE[5 * b0 : 5 * b1]
-    blocks[k][: 5 * (b1 - b0)] += GE0 @ GE0.T
+    k = net.patch_node
+    GE0 = GE[pb.patch]  # the patch's rows: its supernode's own unknowns
+    blocks[k][: len(GE0)] += GE0 @ GE0.T
     try:
         return SupernodalCholesky.factor(net.sn, blocks, overwrite=True)
     except NotPositiveDefiniteError as exc:
@@ -1084,7 +1084,8 @@ def _step(pb: _Problem, st: _State, lin: _Linear, timings: dict, F: _Factorised 
     """
     if F is None:
         blocks, b_s, border, pairs = _assemble(pb, lin, timings)
-        # The gauge columns' scale: the mean diagonal of N per parameter type.
+        # The gauge columns' scale: the mean diagonal of N per parameter type (over all stars;
+        # it only conditions the bordered system, whose solution does not depend on it).
         d_diag = np.concatenate([np.diagonal(B) for B in blocks]).reshape(-1, 5)
         d_scale = np.sqrt(np.mean(d_diag, axis=0))
         scale_cols = np.array([d_scale[0]] * 3 + [d_scale[2]] * 3)
