@@ -83,7 +83,7 @@ def nested_dissection(
         raise ValueError(f"balance = {balance}: must be in [0.05, 0.5]")
     adj = _symmetric(adj)
     n = adj.shape[0]
-    nodes: list = []  # [vertices (old indices, sorted), parent index or -1], postorder
+    nodes: list = []  # [vertices (old indices), parent index or -1], postorder
 
     def dissect(vs: np.ndarray) -> int:
         sep = _separator(adj, vs, leaf_size, balance)
@@ -133,9 +133,6 @@ def graph_supernodes(adj, order, node_start, parent, width: int = 1) -> Supernod
         set is closed under the parent, as :class:`Supernodes` requires.
     """
     order = np.asarray(order, dtype=np.int64)
-    n = len(order)
-    inv = np.empty(n, dtype=np.int64)
-    inv[order] = np.arange(n)
     A = _symmetric(adj)[order][:, order].tocsr()
     K = len(parent)
     sub_first = node_start[:-1].copy()  # first vertex of each supernode's subtree
@@ -229,7 +226,7 @@ class Supernodes:
     index: list = field(init=False, repr=False)  # own rows then ``below``, per supernode
     rel: list = field(init=False, repr=False)  # positions of ``below[k]`` in index[parent]
     runs: list = field(init=False, repr=False)  # rel as runs: (start in below, in parent, length)
-    gather: list = field(init=False, repr=False)  # (j0, j1, rows, cols) per ancestor block
+    gather: list = field(init=False, repr=False)  # (j0, j1, a, rows, cols) per ancestor block
 
     def __post_init__(self):
         self.first = _integers(self.first, "first")
@@ -267,22 +264,27 @@ class Supernodes:
             cut = np.flatnonzero(np.diff(rel) != 1) + 1
             c0 = np.concatenate([[0], cut])
             c1 = np.append(cut, len(rel))
-            runs = [(int(a), int(rel[a]), int(e - a)) for a, e in zip(c0, c1, strict=True)]
-            self.runs.append(runs)
-            # Where the inverse's entries among the rows below come from: the column block of
-            # each ancestor that owns some of them (a contiguous run of ``b``), rows from that
-            # run on (all in the ancestor's index, by closure).
-            owner = np.searchsorted(self.first, b, side="right") - 1
-            runs = np.flatnonzero(np.diff(owner, prepend=-1))
-            ends = np.append(runs[1:], len(b))
-            blocks = []
-            for j0, j1 in zip(runs, ends, strict=True):
-                a = int(owner[j0])
-                cols = b[j0:j1] - self.first[a]
-                if cols[-1] - cols[0] + 1 == len(cols):  # consecutive: a slice, no gather
-                    cols = slice(int(cols[0]), int(cols[-1]) + 1)
-                blocks.append((int(j0), int(j1), a, self._positions(a, b[j0:], k), cols))
-            self.gather.append(blocks)
+            self.runs.append(
+                [(int(a), int(rel[a]), int(e - a)) for a, e in zip(c0, c1, strict=True)]
+            )
+            self.gather.append(self._gather_plan(k, b))
+
+    def _gather_plan(self, k: int, b: np.ndarray) -> list:
+        """Where the inverse's entries among supernode k's rows below come from: the column
+        block of each ancestor a that owns some of them (a contiguous run j0:j1 of ``b``), its
+        rows from that run on (all in a's index, by closure) and its columns (a slice where
+        they are consecutive)."""
+        owner = np.searchsorted(self.first, b, side="right") - 1
+        starts = np.flatnonzero(np.diff(owner, prepend=-1))
+        ends = np.append(starts[1:], len(b))
+        plan = []
+        for j0, j1 in zip(starts, ends, strict=True):
+            a = int(owner[j0])
+            cols = b[j0:j1] - self.first[a]
+            if cols[-1] - cols[0] + 1 == len(cols):
+                cols = slice(int(cols[0]), int(cols[-1]) + 1)
+            plan.append((int(j0), int(j1), a, self._positions(a, b[j0:], k), cols))
+        return plan
 
     def _positions(self, a: int, rows: np.ndarray, k: int) -> np.ndarray:
         """Positions of ``rows`` in supernode ``a``'s index (they must all be there)."""
