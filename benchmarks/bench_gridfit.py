@@ -6,7 +6,8 @@ Measures, each in a fresh process so that peak memory is the solver's own:
    make the delays, Gauss–Newton to 1e-3 µas, formal errors, scoring, all outputs): wall time,
    peak RSS, the solver's own timings, the catalog errors.
 2. ``direct`` — one Gauss–Newton step (the linear system at the a-priori point) solved by the
-   block elimination, no formal errors: the reference solution of that linear system.
+   tile elimination and the supernodal factor, no formal errors: the reference solution of that
+   linear system.
 3. ``lsmr`` — ``scipy.sparse.linalg.lsmr`` on the same linear system, written out as the sparse
    whitened Jacobian of all star and tile parameters plus the six gauge rows, columns scaled to
    unit norm (what a user would otherwise reach for), run for a ladder of iteration counts; each
