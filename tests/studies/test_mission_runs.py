@@ -5,11 +5,9 @@ from __future__ import annotations
 
 import hashlib
 import json
-import os
 import signal
 import subprocess
 import sys
-import time
 from pathlib import Path
 
 import pytest
@@ -48,23 +46,41 @@ def n_parts(out: Path) -> int:
         return 0
 
 
+#: The killed run's driver: the CLI with the runner's recorder wrapped so that the process
+#: SIGKILLs itself at a fixed point of the run, whatever the machine's speed.  (Polling the
+#: manifest from outside raced: the manifest is rewritten at most once a second, and on a fast
+#: host the whole run's 22 parts finished between two rewrites, so the kill came too late.)
+#: The manifest is forced to disk after the 2nd part; the 3rd and 4th parts' files are on disk
+#: when the kill comes but may be missing from the manifest, so the rerun must redo them.
+KILLING_DRIVER = """
+import os, signal
+import studies.runner as runner
+record = runner._Recorder.record
+def killing_record(self, rec, task):
+    record(self, rec, task)
+    if len(self.parts) == 2:
+        self.save(force=True)
+    if len(self.parts) == 4:
+        os.kill(os.getpid(), signal.SIGKILL)
+runner._Recorder.record = killing_record
+from studies.cli import main
+main()
+"""
+
+
 def test_sigkill_then_rerun_gives_the_same_delay_file(small_schedule, tmp_path):
     ref = tmp_path / "ref"
     subprocess.run(run_cmd(small_schedule, ref), check=True, cwd=ROOT, capture_output=True)
     n_total = n_parts(ref)
-    assert n_total >= 4
+    assert n_total >= 5
 
     out = tmp_path / "killed"
-    proc = subprocess.Popen(run_cmd(small_schedule, out), cwd=ROOT, stdout=subprocess.DEVNULL,
-                            stderr=subprocess.DEVNULL, start_new_session=True)  # fmt: skip
-    deadline = time.time() + 120
-    while n_parts(out) < 2 and time.time() < deadline and proc.poll() is None:
-        time.sleep(0.05)
-    assert proc.poll() is None, "the run finished before it could be killed"
-    os.killpg(proc.pid, signal.SIGKILL)
-    proc.wait()
+    cmd = [sys.executable, "-c", KILLING_DRIVER, *run_cmd(small_schedule, out)[3:]]
+    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, timeout=300)
+    assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     done = n_parts(out)
-    assert 0 < done < n_total
+    assert 2 <= done <= 4 < n_total
+    assert len(list((out / "run" / "parts").glob("part-*.parquet"))) == 4
     assert not (out / "delays.parquet").exists()
 
     subprocess.run(run_cmd(small_schedule, out), check=True, cwd=ROOT, capture_output=True)
