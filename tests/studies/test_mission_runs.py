@@ -30,13 +30,12 @@ def small_schedule(tmp_path_factory, config_test_scale):
     return d
 
 
-def simsim(*args) -> list[str]:
-    return [sys.executable, "-c", "from studies.cli import main; main()", *args]
+CLI_DRIVER = "from studies.cli import main; main()"
 
 
-def run_cmd(sched: Path, out: Path) -> list[str]:
-    return simsim("run", "--fidelity", "fast", "--schedule", str(sched), "--out", str(out),
-                  "--batch", "60", "--scheduler", "synchronous")  # fmt: skip
+def run_cmd(sched: Path, out: Path, driver: str = CLI_DRIVER) -> list[str]:
+    return [sys.executable, "-c", driver, "run", "--fidelity", "fast", "--schedule", str(sched),
+            "--out", str(out), "--batch", "60", "--scheduler", "synchronous"]  # fmt: skip
 
 
 def n_parts(out: Path) -> int:
@@ -75,8 +74,8 @@ def test_sigkill_then_rerun_gives_the_same_delay_file(small_schedule, tmp_path):
     assert n_total >= 5
 
     out = tmp_path / "killed"
-    cmd = [sys.executable, "-c", KILLING_DRIVER, *run_cmd(small_schedule, out)[3:]]
-    proc = subprocess.run(cmd, cwd=ROOT, capture_output=True, timeout=300)
+    proc = subprocess.run(run_cmd(small_schedule, out, KILLING_DRIVER), cwd=ROOT,
+                          capture_output=True, timeout=300)  # fmt: skip
     assert proc.returncode == -signal.SIGKILL, proc.stderr.decode()[-2000:]
     done = n_parts(out)
     assert 2 <= done <= 4 < n_total
